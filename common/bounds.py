@@ -1,0 +1,81 @@
+"""The one set of bounds every input path applies (config puts, TOML files, wrench and reference keys).
+
+Below a hard minimum a value is meaningless (a negative stiffness, a negative time constant) and the
+whole input is rejected; above the maximum a finite value is saturated to it, with a warning.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Bound:
+    """``minimum`` rejects, ``maximum`` saturates. Units are those of the field."""
+
+    minimum: float
+    maximum: float
+    unit: str
+
+
+CONTROLLER_BOUNDS: dict[str, Bound] = {
+    "stiffness_translational_n_m": Bound(0.0, 5000.0, "N/m"),
+    "stiffness_rotational_nm_rad": Bound(0.0, 500.0, "N m/rad"),
+    "stiffness_nullspace_nm_rad": Bound(0.0, 100.0, "N m/rad"),
+    "damping_factor_translational": Bound(0.0, 2.0, ""),
+    "damping_factor_rotational": Bound(0.0, 2.0, ""),
+    "damping_factor_nullspace": Bound(0.0, 2.0, ""),
+    "stiffness_filter_s": Bound(0.0, 10.0, "s"),
+    "reference_filter_s": Bound(0.0, 10.0, "s"),
+    "wrench_filter_s": Bound(0.0, 10.0, "s"),
+    "nullspace_filter_s": Bound(0.0, 10.0, "s"),
+    "torque_rate_limit_nm_s": Bound(1.0, 20000.0, "N m/s"),
+    "error_clamp_translational_m": Bound(0.001, 1.0, "m"),
+    "error_clamp_rotational_rad": Bound(0.01, 3.1416, "rad"),
+}
+
+#: Commanded wrench limits, symmetric: force [N] and torque [N m].
+WRENCH_FORCE_MAX_N = 60.0
+WRENCH_TORQUE_MAX_NM = 15.0
+
+#: Perturbations may be larger than commands (they stand for a person or the environment).
+PERTURB_FORCE_MAX_N = 200.0
+PERTURB_TORQUE_MAX_NM = 50.0
+
+#: Reference positions are saturated into a sphere about the shoulder (joint 2) [m].
+WORKSPACE_CENTRE_BASE_M = (0.0, 0.0, 0.36)
+WORKSPACE_RADIUS_M = 1.0
+
+
+class OutOfBounds(ValueError):
+    """A value below its hard minimum: the input is rejected whole."""
+
+
+def saturate(name: str, value: float | list[float], bound: Bound, warnings: list[str]) -> float | list[float]:
+    """Return ``value`` clipped to ``bound.maximum``; raise ``OutOfBounds`` below ``bound.minimum``.
+
+    Appends a warning naming the field, the value and the limit for every saturated element.
+    """
+    values = value if isinstance(value, list) else [value]
+    out: list[float] = []
+    for i, v in enumerate(values):
+        label = name if not isinstance(value, list) else f"{name}[{i}]"
+        if v < bound.minimum:
+            raise OutOfBounds(f"{label} = {v:g} {bound.unit} is below its minimum {bound.minimum:g} {bound.unit}".strip())
+        if v > bound.maximum:
+            warnings.append(f"{label} = {v:g} {bound.unit} saturated to {bound.maximum:g} {bound.unit}".strip())
+            v = bound.maximum
+        out.append(float(v))
+    return out if isinstance(value, list) else out[0]
+
+
+def saturate_symmetric(name: str, values: list[float], limits: list[float], unit: list[str], warnings: list[str]) -> list[float]:
+    """Clip each element of ``values`` to ``[-limits[i], limits[i]]`` with a warning per clipped element."""
+    out = []
+    for i, (v, lim) in enumerate(zip(values, limits, strict=True)):
+        if abs(v) > lim:
+            clipped = lim if v > 0 else -lim
+            warnings.append(f"{name}[{i}] = {v:g} {unit[i]} saturated to {clipped:g} {unit[i]}")
+            v = clipped
+        out.append(float(v))
+    return out

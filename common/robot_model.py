@@ -1,0 +1,107 @@
+"""The iiwa 14 model, one MJCF for MuJoCo (the simulator) and Pinocchio (the controller).
+
+The tool is configured through MjSpec before compiling, so both libraries see the same TCP and mass.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from common.config import ToolConfig
+
+MODEL_DIR = Path(__file__).resolve().parent / "models" / "iiwa14"
+ROBOT_XML = MODEL_DIR / "iiwa14.xml"
+SCENE_XML = MODEL_DIR / "scene.xml"
+
+JOINT_NAMES = tuple(f"joint{i}" for i in range(1, 8))
+LINK_NAMES = tuple(f"link{i}" for i in range(1, 8))
+TCP_SITE = "tcp"
+FLANGE_SITE = "flange"
+TOOL_BODY = "tool"
+
+#: Manufacturer's limits of the iiwa 14 R820 (the parameter table), per joint A1..A7.
+POSITION_LIMIT_RAD = np.radians([170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 175.0])
+VELOCITY_LIMIT_RAD_S = np.radians([85.0, 85.0, 100.0, 75.0, 130.0, 135.0, 135.0])
+TORQUE_LIMIT_NM = np.array([320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0])
+LINK_MASSES_KG = {"base": 5.0, "link1": 5.76, "link2": 6.35, "link3": 3.5, "link4": 3.5,
+                  "link5": 3.5, "link6": 1.8, "link7": 1.2}
+
+
+class ModelError(RuntimeError):
+    """The model file is missing or does not compile."""
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    """Simulator-only options: they change the plant, never the controller's model."""
+
+    scene: str = "table"
+    timestep_s: float = 0.001
+    joint_damping_nm_s_rad: float = 0.0
+    joint_frictionloss_nm: float = 0.0
+
+
+def _spec(path: Path, tool: ToolConfig) -> mujoco.MjSpec:
+    if not path.is_file():
+        raise ModelError(f"robot model not found: {path}")
+    try:
+        spec = mujoco.MjSpec.from_file(str(path))
+    except Exception as exc:  # MuJoCo raises ValueError with the parser's message
+        raise ModelError(f"cannot parse {path}: {exc}") from None
+    body = spec.body(TOOL_BODY)
+    site = spec.site(TCP_SITE)
+    if body is None or site is None:
+        raise ModelError(f"{path} has no '{TOOL_BODY}' body or '{TCP_SITE}' site")
+    site.pos = list(tool.tcp_offset_m)
+    site.quat = list(tool.tcp_quat_wxyz)
+    body.mass = float(tool.mass_kg)
+    body.ipos = list(tool.com_m)
+    # A point-like tool: a small inertia that scales with its mass keeps the model well posed.
+    i = max(tool.mass_kg, 1e-6) * 1e-3
+    body.inertia = [i, i, i]
+    return spec
+
+
+def load_mujoco(tool: ToolConfig | None = None, options: SimOptions | None = None) -> mujoco.MjModel:
+    """Compile the simulated plant: the scene (or the robot alone) with the configured tool."""
+    tool = tool or ToolConfig()
+    options = options or SimOptions()
+    path = SCENE_XML if options.scene == "table" else ROBOT_XML
+    spec = _spec(path, tool)
+    for name in JOINT_NAMES:
+        joint = spec.joint(name)
+        joint.damping = [options.joint_damping_nm_s_rad, 0.0, 0.0]  # MuJoCo 4: polynomial coefficients
+        joint.frictionloss = options.joint_frictionloss_nm
+    spec.option.timestep = options.timestep_s
+    try:
+        return spec.compile()
+    except Exception as exc:
+        raise ModelError(f"cannot compile {path}: {exc}") from None
+
+
+def robot_xml(tool: ToolConfig | None = None) -> str:
+    """The robot-only MJCF with the configured tool, as text (what Pinocchio loads)."""
+    return _spec(ROBOT_XML, tool or ToolConfig()).to_xml()
+
+
+def load_pinocchio(tool: ToolConfig | None = None):  # -> pinocchio.Model
+    """Build the controller's Pinocchio model from the same MJCF and tool as the simulator."""
+    import pinocchio as pin  # imported here: the simulator side does not need it
+
+    xml = robot_xml(tool)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "iiwa14.xml"
+        path.write_text(xml, encoding="utf-8")
+        return pin.buildModelFromMJCF(str(path))
+
+
+def joint_ids(model: mujoco.MjModel) -> np.ndarray:
+    """qpos/qvel indices of the seven arm joints, in order."""
+    return np.array([model.joint(name).qposadr[0] for name in JOINT_NAMES])
+
+

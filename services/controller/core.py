@@ -1,0 +1,259 @@
+"""The controller's pure core: typed inputs and robot states in, torque commands and status out.
+
+No sockets, no clock, no globals. Inputs (config, reference, wrench) are validated when they are
+submitted, rejected whole or saturated to the shared bounds with warnings, and take effect at the first
+state whose ``seq`` is greater than theirs, in the order they were submitted. The first state makes
+the start bumpless: the reference, its filter and (unless configured) the nullspace target start at
+the measured pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import msgspec
+import numpy as np
+
+from common.bounds import (
+    CONTROLLER_BOUNDS,
+    WORKSPACE_CENTRE_BASE_M,
+    WORKSPACE_RADIUS_M,
+    WRENCH_FORCE_MAX_N,
+    WRENCH_TORQUE_MAX_NM,
+    OutOfBounds,
+    saturate,
+    saturate_symmetric,
+)
+from common.codec import check_finite, InvalidMessage
+from common.config import ControllerParams
+from common.geometry import matrix_from_quat, quat_normalize
+from common.messages import (
+    ControllerConfig,
+    ControllerStatus,
+    Event,
+    JointTorqueCommand,
+    Pose,
+    PoseReference,
+    RobotState,
+    WrenchCommand,
+)
+from common.robot_model import TORQUE_LIMIT_NM
+from services.controller.filters import LowPass, PoseLowPass
+from services.controller.law import Gains, ImpedanceLaw
+from services.controller.safety import TorqueGuard
+
+SOURCE = "controller"
+Input = ControllerConfig | PoseReference | WrenchCommand
+
+
+class Rejected(ValueError):
+    """An input that was not applied; the message says why."""
+
+
+@dataclass
+class StepResult:
+    command: JointTorqueCommand
+    status: ControllerStatus
+    events: list[Event] = field(default_factory=list)
+
+
+def _vec(x: list[float]) -> np.ndarray:
+    return np.asarray(x, dtype=float)
+
+
+def validate_config(update: ControllerConfig, warnings: list[str]) -> ControllerConfig:
+    """Return ``update`` with every given field saturated; raise ``Rejected`` for values below minimum."""
+    try:
+        check_finite(update)
+    except InvalidMessage as exc:
+        raise Rejected(str(exc)) from None
+    changes = {}
+    for name, bound in CONTROLLER_BOUNDS.items():
+        value = getattr(update, name)
+        if value is not None:
+            try:
+                changes[name] = saturate(name, value, bound, warnings)
+            except OutOfBounds as exc:
+                raise Rejected(str(exc)) from None
+    return msgspec.structs.replace(update, **changes)
+
+
+def validate_reference(ref: PoseReference, warnings: list[str]) -> PoseReference:
+    """Normalise the quaternion (reject a zero one) and saturate the position into the workspace sphere."""
+    try:
+        check_finite(ref)
+    except InvalidMessage as exc:
+        raise Rejected(str(exc)) from None
+    quat = _vec(ref.pose_base.quat_wxyz)
+    norm = float(np.linalg.norm(quat))
+    if norm < 0.5 or norm > 2.0:
+        raise Rejected(f"pose_base.quat_wxyz has norm {norm:.3g}: not a rotation (expected a unit quaternion)")
+    position = _vec(ref.pose_base.position_m)
+    centre = _vec(list(WORKSPACE_CENTRE_BASE_M))
+    r = float(np.linalg.norm(position - centre))
+    if r > WORKSPACE_RADIUS_M:
+        position = centre + (position - centre) * (WORKSPACE_RADIUS_M / r)
+        warnings.append(
+            f"pose_base.position_m is {r:.3f} m from the shoulder, saturated to the workspace radius {WORKSPACE_RADIUS_M} m"
+        )
+    twist = ref.twist_base
+    if twist is not None:
+        twist = saturate_symmetric("twist_base", list(twist), [1.0] * 3 + [2.0] * 3, ["m/s"] * 3 + ["rad/s"] * 3, warnings)
+    return msgspec.structs.replace(
+        ref, pose_base=Pose(position.tolist(), (quat / norm).tolist()), twist_base=twist
+    )
+
+
+def validate_wrench(cmd: WrenchCommand, warnings: list[str]) -> WrenchCommand:
+    try:
+        check_finite(cmd)
+    except InvalidMessage as exc:
+        raise Rejected(str(exc)) from None
+    limits = [WRENCH_FORCE_MAX_N] * 3 + [WRENCH_TORQUE_MAX_NM] * 3
+    wrench = saturate_symmetric("wrench", list(cmd.wrench), limits, ["N"] * 3 + ["N m"] * 3, warnings)
+    return msgspec.structs.replace(cmd, wrench=wrench)
+
+
+class ImpedanceController:
+    """Cartesian impedance controller core: ``submit`` inputs, ``step`` on every robot state."""
+
+    def __init__(self, pin_model, params: ControllerParams | None = None) -> None:
+        self.law = ImpedanceLaw(pin_model)
+        self.params = params or ControllerParams()
+        self.guard = TorqueGuard(TORQUE_LIMIT_NM)
+        self._pending: list[Input] = []
+        self._reference: PoseReference | None = None
+        self._wrench = WrenchCommand(wrench=[0.0] * 6)
+        self._started = False
+        self._last_stamp_ns: int | None = None
+        p = self.params
+        self._stiffness = LowPass(np.r_[p.stiffness_translational_n_m, p.stiffness_rotational_nm_rad])
+        self._damping = LowPass(np.r_[p.damping_factor_translational, p.damping_factor_rotational])
+        self._stiffness_ns = LowPass(np.array([p.stiffness_nullspace_nm_rad, p.damping_factor_nullspace]))
+        self._wrench_filter = LowPass(np.zeros(6))
+        self._ref_filter = PoseLowPass(np.zeros(3), np.array([1.0, 0, 0, 0]))
+        self._nullspace_filter = LowPass(np.zeros(self.law.nv))
+
+    # -- inputs ---------------------------------------------------------------------------------
+
+    def submit(self, message: Input) -> list[str]:
+        """Validate an input and queue it. Returns warnings (saturations); raises ``Rejected``."""
+        warnings: list[str] = []
+        match message:
+            case ControllerConfig():
+                message = validate_config(message, warnings)
+            case PoseReference():
+                message = validate_reference(message, warnings)
+            case WrenchCommand():
+                message = validate_wrench(message, warnings)
+            case _:
+                raise Rejected(f"unsupported input type {type(message).__name__}")
+        self._pending.append(message)
+        return warnings
+
+    def effective_config(self) -> ControllerConfig:
+        """The settings in force (targets; the filtered values are in the status)."""
+        return self.params.as_message()
+
+    def _apply(self, message: Input) -> None:
+        match message:
+            case ControllerConfig():
+                changes = {
+                    name: value
+                    for name in msgspec.structs.asdict(self.params)
+                    if (value := getattr(message, name)) is not None
+                }
+                self.params = msgspec.structs.replace(self.params, **changes)
+            case PoseReference():
+                self._reference = message
+            case WrenchCommand():
+                self._wrench = message
+
+    # -- the control step -----------------------------------------------------------------------
+
+    def step(self, state: RobotState) -> StepResult:
+        events: list[Event] = []
+        still_pending = []
+        for message in self._pending:
+            if message.seq < state.seq or message.seq == 0:
+                self._apply(message)
+            else:
+                still_pending.append(message)
+        self._pending = still_pending
+
+        q = _vec(state.q_rad)
+        dq = _vec(state.dq_rad_s)
+        p = self.params
+        if self._last_stamp_ns is None:
+            dt = state.sample_time_s
+        else:
+            dt = min(max((state.stamp_ns - self._last_stamp_ns) * 1e-9, 0.0), 0.1)
+        self._last_stamp_ns = state.stamp_ns
+
+        if not self._started:
+            position, quat = self.law.tcp_pose(q)
+            if self._reference is None:
+                self._reference = PoseReference(pose_base=Pose(position.tolist(), quat.tolist()), source=SOURCE)
+            self._ref_filter.reset(position, quat)
+            self._nullspace_filter.value[:] = q if p.nullspace_target_rad is None else p.nullspace_target_rad
+            self.guard.reset()
+            self._started = True
+            events.append(Event(level="info", code="started", message="bumpless start at the measured pose",
+                                seq=state.seq, stamp_ns=state.stamp_ns, source=SOURCE))
+
+        # Filters toward the targets, with the measured dt.
+        ref = self._reference
+        self._ref_filter.step(_vec(ref.pose_base.position_m), _vec(ref.pose_base.quat_wxyz), p.reference_filter_s, dt)
+        K = self._stiffness.step(np.r_[p.stiffness_translational_n_m, p.stiffness_rotational_nm_rad], p.stiffness_filter_s, dt)
+        Z = self._damping.step(np.r_[p.damping_factor_translational, p.damping_factor_rotational], p.stiffness_filter_s, dt)
+        Kn, Zn = self._stiffness_ns.step(
+            np.array([p.stiffness_nullspace_nm_rad, p.damping_factor_nullspace]), p.stiffness_filter_s, dt
+        )
+        if p.nullspace_target_rad is not None:
+            qn = self._nullspace_filter.step(_vec(p.nullspace_target_rad), p.nullspace_filter_s, dt)
+        else:
+            qn = self._nullspace_filter.value
+        wrench_target = _vec(self._wrench.wrench)
+        if self._wrench.frame == "tool":
+            # Fixed in the tool: re-expressed in the base every step (same point, the TCP, so only R).
+            R = matrix_from_quat(quat_normalize(state.pose_tool_base.quat_wxyz))
+            wrench_target = np.r_[R @ wrench_target[:3], R @ wrench_target[3:]]
+        # Filtered in the base frame, so a change of frame never makes the wrench jump.
+        wrench_base = self._wrench_filter.step(wrench_target, p.wrench_filter_s, dt).copy()
+
+        gains = Gains(
+            stiffness=K.copy(),
+            damping_factor=Z.copy(),
+            stiffness_nullspace=float(Kn),
+            damping_factor_nullspace=float(Zn),
+            damping_design=p.damping_design,
+            nullspace_projector=p.nullspace_projector,
+            coriolis=p.coriolis_compensation,
+            gravity=p.gravity_compensation,
+            error_clamp_translational_m=p.error_clamp_translational_m,
+            error_clamp_rotational_rad=p.error_clamp_rotational_rad,
+        )
+        twist = None if ref.twist_base is None else _vec(ref.twist_base)
+        out = self.law.compute(q, dq, self._ref_filter.position_m, self._ref_filter.quat_wxyz, twist,
+                               wrench_base, qn, gains)
+        guarded = self.guard.apply(out.tau_nm, p.torque_rate_limit_nm_s, dt)
+        if guarded.non_finite:
+            events.append(Event(level="error", code="non_finite_torque", seq=state.seq, stamp_ns=state.stamp_ns,
+                                source=SOURCE, message="the law gave a non-finite torque; ramping to zero"))
+        tau = guarded.tau_nm.tolist()
+        header = {"seq": state.seq, "stamp_ns": state.stamp_ns, "source": SOURCE}
+        command = JointTorqueCommand(tau_nm=tau, **header)
+        status = ControllerStatus(
+            pose_error=out.pose_error.tolist(),
+            reference_base=Pose(self._ref_filter.position_m.tolist(), self._ref_filter.quat_wxyz.tolist()),
+            stiffness_effective=K.tolist(),
+            damping_effective=out.damping_diag.tolist(),
+            stiffness_nullspace_effective=float(Kn),
+            wrench_commanded_base=wrench_base.tolist(),
+            tau_nm=tau,
+            rate_limited=guarded.rate_limited,
+            torque_limited=guarded.torque_limited,
+            tick_compute_us=0.0,
+            **header,
+        )
+        return StepResult(command, status, events)

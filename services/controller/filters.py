@@ -1,0 +1,52 @@
+"""First-order filters with time constants in seconds, stepped with the measured dt."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.geometry import slerp
+
+
+def blend(tau_s: float, dt_s: float) -> float:
+    """Share of the way to the target one step of ``dt_s`` covers: ``1 - exp(-dt/tau)``; 1 when ``tau = 0``.
+
+    Exact for any dt, so a step response reaches 63.2% after one time constant whatever the rate.
+    """
+    if tau_s <= 0.0:
+        return 1.0
+    if dt_s <= 0.0:
+        return 0.0
+    return -math.expm1(-dt_s / tau_s)
+
+
+class LowPass:
+    """Vector first-order low-pass: ``x += blend(tau, dt) * (target - x)``."""
+
+    def __init__(self, initial: np.ndarray) -> None:
+        self.value = np.array(initial, dtype=float)
+
+    def step(self, target: np.ndarray, tau_s: float, dt_s: float) -> np.ndarray:
+        self.value += blend(tau_s, dt_s) * (target - self.value)
+        return self.value
+
+
+class PoseLowPass:
+    """First-order filter on a pose: linear on position, slerp on orientation (w, x, y, z)."""
+
+    def __init__(self, position_m: np.ndarray, quat_wxyz: np.ndarray) -> None:
+        self.position_m = np.array(position_m, dtype=float)
+        self.quat_wxyz = np.array(quat_wxyz, dtype=float)
+
+    def reset(self, position_m: np.ndarray, quat_wxyz: np.ndarray) -> None:
+        self.position_m[:] = position_m
+        self.quat_wxyz[:] = quat_wxyz
+
+    def step(self, position_m: np.ndarray, quat_wxyz: np.ndarray, tau_s: float, dt_s: float) -> None:
+        a = blend(tau_s, dt_s)
+        self.position_m += a * (position_m - self.position_m)
+        if a >= 1.0:
+            self.quat_wxyz[:] = quat_wxyz
+        elif a > 0.0:
+            self.quat_wxyz[:] = slerp(self.quat_wxyz, quat_wxyz, a)

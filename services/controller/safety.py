@@ -1,0 +1,41 @@
+"""The controller's output guards: finiteness, torque-rate limit [N m/s] and joint torque limits [N m]."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class GuardResult:
+    tau_nm: np.ndarray
+    rate_limited: bool
+    torque_limited: bool
+    non_finite: bool
+
+
+class TorqueGuard:
+    """Clamp each joint's overlay torque change to ``rate * dt`` and its value to the joint limit.
+
+    The rate budget uses the measured dt, so the limit holds in N m/s at any control rate.
+    A non-finite law output is replaced by the last safe torque moved toward zero.
+    """
+
+    def __init__(self, torque_limit_nm: np.ndarray) -> None:
+        self.torque_limit_nm = np.asarray(torque_limit_nm, dtype=float)
+        self.last_nm = np.zeros_like(self.torque_limit_nm)
+
+    def reset(self, tau_nm: np.ndarray | None = None) -> None:
+        self.last_nm[:] = 0.0 if tau_nm is None else tau_nm
+
+    def apply(self, tau_nm: np.ndarray, rate_limit_nm_s: float, dt_s: float) -> GuardResult:
+        non_finite = not bool(np.all(np.isfinite(tau_nm)))
+        target = np.zeros_like(self.last_nm) if non_finite else tau_nm
+        step = rate_limit_nm_s * max(dt_s, 0.0)
+        limited = np.clip(target, self.last_nm - step, self.last_nm + step)
+        rate_limited = bool(np.any(limited != target))
+        clamped = np.clip(limited, -self.torque_limit_nm, self.torque_limit_nm)
+        torque_limited = bool(np.any(clamped != limited))
+        self.last_nm[:] = clamped
+        return GuardResult(clamped.copy(), rate_limited, torque_limited, non_finite)

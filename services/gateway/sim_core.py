@@ -1,0 +1,259 @@
+"""The simulated robot: MuJoCo behind the same state and command messages as the real arm.
+
+Like the iiwa in torque mode, it compensates gravity itself (switchable), adds the commanded overlay
+torque, and clamps the sum to the joint torque limits. One ``step`` is one control period, made of
+``physics_substeps`` MuJoCo steps with the torque held. External torques and the wrench on the tool
+are ground truth from the applied perturbation and the contacts.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from common.bounds import PERTURB_FORCE_MAX_N, PERTURB_TORQUE_MAX_NM, saturate_symmetric
+from common.codec import InvalidMessage, check_finite
+from common.config import GatewayConfig, ToolConfig
+from common.geometry import quat_from_matrix
+from common.messages import Perturbation, Pose, RobotState, SimTruth
+from common.robot_model import (
+    FLANGE_SITE,
+    JOINT_NAMES,
+    LINK_NAMES,
+    TCP_SITE,
+    TOOL_BODY,
+    TORQUE_LIMIT_NM,
+    SimOptions,
+    load_mujoco,
+)
+
+SOURCE = "gateway"
+
+
+class PerturbationRejected(ValueError):
+    """A perturbation naming an unknown body or holding non-finite numbers."""
+
+
+class SimRobot:
+    """MuJoCo plant with the robot's own gravity compensation, torque limits and perturbation input."""
+
+    def __init__(self, config: GatewayConfig | None = None, tool: ToolConfig | None = None) -> None:
+        self.config = config or GatewayConfig()
+        period_s = 1.0 / self.config.control_rate_hz
+        self.period_ns = int(round(period_s * 1e9))
+        self.model = load_mujoco(
+            tool,
+            SimOptions(
+                scene=self.config.scene,
+                timestep_s=period_s / self.config.physics_substeps,
+                joint_damping_nm_s_rad=self.config.joint_damping_nm_s_rad,
+                joint_frictionloss_nm=self.config.joint_frictionloss_nm,
+            ),
+        )
+        self.data = mujoco.MjData(self.model)
+        self._scratch = mujoco.MjData(self.model)  # gravity evaluation at zero velocity
+        self.qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
+        self.vadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
+        self.tcp_site = self.model.site(TCP_SITE).id
+        self.flange_site = self.model.site(FLANGE_SITE).id
+        self.tool_body = self.model.body(TOOL_BODY).id
+        self._robot_bodies = {self.model.body(n).id for n in (*LINK_NAMES, TOOL_BODY)}
+        self.gravity_compensation = self.config.gravity_compensation
+        self.seq = 0
+        self.tau_commanded = np.zeros(7)
+        self._tau_external = np.zeros(7)
+        self._perturbation: Perturbation | None = None
+        self._perturbation_end_ns: int | None = None
+        self._pending_perturbations: list[Perturbation] = []
+        self._applied_tcp_base = np.zeros(6)
+        self._contact_tcp_base = np.zeros(6)
+        self._contact_count = 0
+        self.reset(np.asarray(self.config.initial_q_rad, dtype=float))
+
+    # -- set-up ----------------------------------------------------------------------------------
+
+    def reset(self, q_rad: np.ndarray) -> None:
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self.qadr] = q_rad
+        mujoco.mj_forward(self.model, self.data)
+        self.seq = 0
+        self.tau_commanded[:] = 0.0
+        self._update_truth()
+
+    @property
+    def stamp_ns(self) -> int:
+        return self.seq * self.period_ns
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.data.qpos[self.qadr].copy()
+
+    @property
+    def dq(self) -> np.ndarray:
+        return self.data.qvel[self.vadr].copy()
+
+    def gravity_torque(self) -> np.ndarray:
+        """g(q) [N m] of the model, as the robot's own gravity compensation computes it."""
+        s = self._scratch
+        s.qpos[:] = self.data.qpos
+        s.qvel[:] = 0.0
+        mujoco.mj_kinematics(self.model, s)
+        mujoco.mj_comPos(self.model, s)
+        out = np.zeros(self.model.nv)
+        mujoco.mj_rne(self.model, s, 0, out)
+        return out[self.vadr]
+
+    # -- perturbations ----------------------------------------------------------------------------
+
+    def submit_perturbation(self, p: Perturbation) -> list[str]:
+        """Validate and queue a perturbation; it starts at the first step after its ``seq``."""
+        try:
+            check_finite(p)
+        except InvalidMessage as exc:
+            raise PerturbationRejected(str(exc)) from None
+        if p.body not in ("tcp", *LINK_NAMES, TOOL_BODY):
+            raise PerturbationRejected(
+                f"unknown body {p.body!r}: use 'tcp', '{TOOL_BODY}' or one of {', '.join(LINK_NAMES)}"
+            )
+        warnings: list[str] = []
+        limits = [PERTURB_FORCE_MAX_N] * 3 + [PERTURB_TORQUE_MAX_NM] * 3
+        wrench = saturate_symmetric("wrench", list(p.wrench), limits, ["N"] * 3 + ["N m"] * 3, warnings)
+        self._pending_perturbations.append(Perturbation(**{**_fields(p), "wrench": wrench}))
+        return warnings
+
+    def _start_pending_perturbations(self) -> None:
+        keep = []
+        for p in self._pending_perturbations:
+            if p.seq < self.seq or p.seq == 0:
+                if p.duration_s == 0.0:
+                    self._perturbation, self._perturbation_end_ns = None, None
+                else:
+                    self._perturbation = p
+                    self._perturbation_end_ns = (
+                        None if p.duration_s is None else self.stamp_ns + int(round(p.duration_s * 1e9))
+                    )
+            else:
+                keep.append(p)
+        self._pending_perturbations = keep
+
+    def _perturbation_frame(self, p: Perturbation) -> tuple[int, np.ndarray, np.ndarray]:
+        """Body id, point of application (world) and the rotation of the components' frame."""
+        d = self.data
+        if p.body == "tcp":
+            R = d.site_xmat[self.tcp_site].reshape(3, 3)
+            return self.tool_body, d.site_xpos[self.tcp_site] + R @ np.asarray(p.point_m), R
+        body = self.model.body(p.body).id
+        R = d.xmat[body].reshape(3, 3)
+        return body, d.xpos[body] + R @ np.asarray(p.point_m), R
+
+    def _apply_perturbation(self) -> None:
+        d = self.data
+        d.qfrc_applied[:] = 0.0
+        self._applied_tcp_base[:] = 0.0
+        p = self._perturbation
+        if p is None:
+            return
+        if self._perturbation_end_ns is not None and self.stamp_ns >= self._perturbation_end_ns:
+            self._perturbation = None
+            return
+        body, point, R = self._perturbation_frame(p)
+        w = np.asarray(p.wrench, dtype=float)
+        force, torque = (w[:3], w[3:]) if p.frame == "base" else (R @ w[:3], R @ w[3:])
+        mujoco.mj_applyFT(self.model, d, force, torque, point, body, d.qfrc_applied)
+        if p.body in ("tcp", TOOL_BODY):
+            r = point - d.site_xpos[self.tcp_site]
+            self._applied_tcp_base[:3] = force
+            self._applied_tcp_base[3:] = torque + np.cross(r, force)
+
+    # -- stepping ---------------------------------------------------------------------------------
+
+    def step(self, tau_overlay_nm: np.ndarray) -> None:
+        """Advance one control period with the overlay torque [N m] held; the seq advances by one."""
+        tau = np.clip(np.nan_to_num(np.asarray(tau_overlay_nm, dtype=float)), -TORQUE_LIMIT_NM, TORQUE_LIMIT_NM)
+        self.tau_commanded[:] = tau
+        self._start_pending_perturbations()
+        for _ in range(self.config.physics_substeps):
+            total = tau + (self.gravity_torque() if self.gravity_compensation else 0.0)
+            # ctrlrange is the torque limit: MuJoCo clamps the sum of gravity compensation and overlay.
+            self.data.ctrl[:] = total
+            self._apply_perturbation()
+            mujoco.mj_step(self.model, self.data)
+        self.seq += 1
+        # Kinematics at the new state, so that state and truth describe the same instant.
+        mujoco.mj_forward(self.model, self.data)
+        self._update_truth()
+
+    def _update_truth(self) -> None:
+        d, m = self.data, self.model
+        tau_ext = d.qfrc_applied[self.vadr].copy()
+        contact = np.zeros(6)
+        count = 0
+        qfrc = np.zeros(m.nv)
+        frame_force = np.zeros(6)
+        p_tcp = d.site_xpos[self.tcp_site]
+        for i in range(d.ncon):
+            c = d.contact[i]
+            b1, b2 = m.geom_bodyid[c.geom[0]], m.geom_bodyid[c.geom[1]]
+            on_robot = [b for b in (b1, b2) if b in self._robot_bodies]
+            if not on_robot:
+                continue
+            count += 1
+            mujoco.mj_contactForce(m, d, i, frame_force)
+            # The contact frame's rows are its axes in world; the force acts on geom[1] from geom[0].
+            R_c = c.frame.reshape(3, 3)
+            f_world = R_c.T @ frame_force[:3]
+            body = b2 if b2 in self._robot_bodies else b1
+            sign = 1.0 if body == b2 else -1.0
+            f_on_robot = sign * f_world
+            qfrc[:] = 0.0
+            mujoco.mj_applyFT(m, d, f_on_robot, np.zeros(3), c.pos, body, qfrc)
+            tau_ext += qfrc[self.vadr]
+            if body == self.tool_body:
+                contact[:3] += f_on_robot
+                contact[3:] += np.cross(c.pos - p_tcp, f_on_robot)
+        self._tau_external = tau_ext
+        self._contact_tcp_base = contact
+        self._contact_count = count
+
+    # -- outputs ----------------------------------------------------------------------------------
+
+    def _pose(self, site: int) -> Pose:
+        d = self.data
+        return Pose(d.site_xpos[site].tolist(), quat_from_matrix(d.site_xmat[site].reshape(3, 3)).tolist())
+
+    def state(self, mode: str = "lockstep", holding: bool = False, counts: tuple[int, int, int] = (0, 0, 0)) -> RobotState:
+        d = self.data
+        return RobotState(
+            seq=self.seq,
+            stamp_ns=self.stamp_ns,
+            source=SOURCE,
+            q_rad=d.qpos[self.qadr].tolist(),
+            dq_rad_s=d.qvel[self.vadr].tolist(),
+            tau_measured_nm=d.actuator_force.tolist(),
+            tau_commanded_nm=self.tau_commanded.tolist(),
+            tau_external_nm=self._tau_external.tolist(),
+            pose_flange_base=self._pose(self.flange_site),
+            pose_tool_base=self._pose(self.tcp_site),
+            mode=mode,
+            gravity_compensated=self.gravity_compensation,
+            holding=holding,
+            cycles_fresh=counts[0],
+            cycles_late=counts[1],
+            cycles_missed=counts[2],
+            sample_time_s=self.period_ns * 1e-9,
+        )
+
+    def truth(self) -> SimTruth:
+        return SimTruth(
+            seq=self.seq,
+            stamp_ns=self.stamp_ns,
+            source=SOURCE,
+            wrench_applied_tool_base=self._applied_tcp_base.tolist(),
+            wrench_contact_tool_base=self._contact_tcp_base.tolist(),
+            perturbation_active=self._perturbation is not None,
+            contact_count=self._contact_count,
+        )
+
+
+def _fields(p: Perturbation) -> dict:
+    return {name: getattr(p, name) for name in p.__struct_fields__}
