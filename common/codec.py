@@ -7,7 +7,7 @@ Decoding is where bytes enter the stack, so it is where types, lengths and finit
 from __future__ import annotations
 
 import math
-from functools import lru_cache
+from functools import cache
 from typing import Any, TypeVar
 
 import msgspec
@@ -28,7 +28,7 @@ def encode(message: msgspec.Struct) -> bytes:
     return _encoder.encode(message)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _decoder(message_type: type) -> msgspec.json.Decoder:
     return msgspec.json.Decoder(message_type)
 

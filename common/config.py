@@ -12,8 +12,8 @@ from typing import Annotated, Literal
 import msgspec
 from msgspec import Meta
 
-from common.codec import InvalidMessage, check_finite
 from common.bounds import CONTROLLER_BOUNDS, OutOfBounds, saturate
+from common.codec import InvalidMessage, check_finite
 from common.keys import InvalidKeyName, check_name
 from common.messages import ControllerConfig, DampingDesign, JointVec, NullspaceProjector, Vec3, Vec4
 

@@ -24,7 +24,7 @@ from common.bounds import (
     saturate,
     saturate_symmetric,
 )
-from common.codec import check_finite, InvalidMessage
+from common.codec import InvalidMessage, check_finite
 from common.config import ControllerParams
 from common.geometry import matrix_from_quat, quat_normalize
 from common.messages import (
@@ -154,6 +154,11 @@ class ImpedanceController:
     def effective_config(self) -> ControllerConfig:
         """The settings in force (targets; the filtered values are in the status)."""
         return self.params.as_message()
+
+    def current(self, topic: str) -> ControllerConfig | PoseReference | WrenchCommand | None:
+        """The value in force for an input topic: ``config``, ``reference`` or ``wrench``."""
+        return {"config": self.effective_config, "reference": lambda: self._reference,
+                "wrench": lambda: self._wrench}[topic]()
 
     def _apply(self, message: Input) -> None:
         match message:

@@ -62,7 +62,7 @@ class ImpedanceLaw:
     #: Regularisation of ``J M^-1 J^T`` [1/kg]: keeps Lambda finite at a singularity.
     SINGULAR_EPS = 1e-6
 
-    def __init__(self, model: "pin.Model") -> None:
+    def __init__(self, model: pin.Model) -> None:
         self.model = model
         self.data = model.createData()
         self.frame_id = model.getFrameId(TCP_SITE)

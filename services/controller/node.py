@@ -1,0 +1,96 @@
+"""The controller's thin node: binds the core to the bus.
+
+Reads ``robot/state`` and the inputs ``controller/{config,reference,wrench}``; writes ``robot/command``,
+``controller/status`` and ``events``; answers gets on ``controller/config`` with the effective values.
+The law runs inside the state callback: no thread hop between a state and its command.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from common.bus import Bus
+from common.codec import InvalidMessage, decode, encode
+from common.config import StackConfig
+from common.events import EventSink
+from common.keys import Keys
+from common.messages import ControllerConfig, PoseReference, RobotState, WrenchCommand
+from common.robot_model import load_pinocchio
+from services.controller.core import SOURCE, ImpedanceController, Rejected
+
+
+class ControllerNode:
+    def __init__(self, bus: Bus, config: StackConfig, *, pin_model=None) -> None:
+        self.keys = Keys(config.ns, config.robot)
+        self.core = ImpedanceController(pin_model or load_pinocchio(config.tool), config.controller)
+        self.events = EventSink(bus, self.keys, SOURCE)
+        self._lock = threading.Lock()
+        self._last_seq = -1
+        self._last_command: bytes | None = None
+        self.steps = 0
+        self._put_command = bus.publisher(self.keys.command, control=True)
+        self._put_status = bus.publisher(self.keys.controller_status, control=True)
+        self._inputs = {
+            self.keys.controller_config: ControllerConfig,
+            self.keys.reference: PoseReference,
+            self.keys.wrench: WrenchCommand,
+        }
+        for key in self._inputs:
+            bus.subscribe(key, self._on_input)
+            bus.queryable(key, self._on_input_query)
+        bus.subscribe(self.keys.state, self._on_state)
+        bus.declare_token(self.keys.alive(SOURCE))
+
+    def _on_input(self, key: str, payload: bytes) -> None:
+        self._submit(key, payload)
+
+    def _submit(self, key: str, payload: bytes) -> list[str] | str:
+        """Decode, validate and queue an input; returns its warnings, or the reason it was rejected."""
+        try:
+            message = decode(payload, self._inputs[key])
+            with self._lock:
+                warnings = self.core.submit(message)
+        except (InvalidMessage, Rejected) as exc:
+            reason = f"{exc}; nothing was applied"
+            self.events.emit("error", "rejected", reason, key=key)
+            return reason
+        for warning in warnings:
+            self.events.emit("warning", "saturated", warning, key=key, seq=message.seq)
+        return warnings
+
+    def _on_input_query(self, key: str, payload: bytes | None) -> bytes:
+        """A get without payload reads the current value; with one it submits it and confirms.
+
+        The confirming form lets a client know its input is queued before it goes on (lockstep scripts).
+        """
+        if not payload:
+            with self._lock:
+                return encode(self.core.current(key.rsplit("/", 1)[-1]))
+        result = self._submit(key, payload)
+        if isinstance(result, str):
+            raise ValueError(result)
+        return encode({"accepted": True, "warnings": result})
+
+    def _on_state(self, key: str, payload: bytes) -> None:
+        try:
+            state = decode(payload, RobotState)
+        except InvalidMessage as exc:
+            self.events.emit("error", "rejected", str(exc), key=key)
+            return
+        with self._lock:
+            if state.seq <= self._last_seq and self._last_command is not None:
+                # A repeated state (the gateway re-sends when it waited too long): same answer again.
+                if state.seq == self._last_seq:
+                    self._put_command(self._last_command)
+                return
+            t0 = time.perf_counter_ns()
+            result = self.core.step(state)
+            result.status.tick_compute_us = (time.perf_counter_ns() - t0) * 1e-3
+            self._last_seq = state.seq
+            self._last_command = encode(result.command)
+            self.steps += 1
+        self._put_command(self._last_command)
+        self._put_status(encode(result.status))
+        for event in result.events:
+            self.events.publish(event)

@@ -1,0 +1,85 @@
+"""What every service process does around its node: config, the bus, signals, a clean exit.
+
+Errors a person must act on (an unreachable router, a bad config, a missing model) are printed in
+one line with what to do, and the process exits non-zero instead of printing a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+from collections.abc import Callable
+from typing import Any
+
+# Small matrices: BLAS threads only fight the other services for the two cores.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+from common.config import ConfigError, StackConfig, load_config  # noqa: E402
+from common.robot_model import ModelError  # noqa: E402
+
+
+def parse_args(service: str, argv: list[str] | None, extra: Callable[[argparse.ArgumentParser], None] | None = None):
+    parser = argparse.ArgumentParser(prog=f"python -m services.{service}")
+    parser.add_argument("--config", help="session config (TOML); defaults apply without one")
+    parser.add_argument("--endpoint", help="zenoh router endpoint, overrides [bus] endpoint")
+    parser.add_argument("--ns", help="key namespace, overrides ns")
+    parser.add_argument("--robot", help="robot name, overrides robot")
+    parser.add_argument("--mode", choices=["lockstep", "realtime"], help="overrides [gateway] mode")
+    parser.add_argument("--log-level", default=os.environ.get("IMP_LOG_LEVEL", "WARNING"))
+    if extra:
+        extra(parser)
+    return parser.parse_args(argv)
+
+
+def session_config(args: argparse.Namespace) -> StackConfig:
+    import msgspec
+
+    config = load_config(args.config)
+    changes: dict[str, Any] = {}
+    if args.ns:
+        changes["ns"] = args.ns
+    if args.robot:
+        changes["robot"] = args.robot
+    if args.endpoint:
+        changes["bus"] = msgspec.structs.replace(config.bus, endpoint=args.endpoint)
+    if args.mode:
+        changes["gateway"] = msgspec.structs.replace(config.gateway, mode=args.mode)
+    if changes:
+        # Round trip through validation so overrides obey the same rules as the file.
+        config = msgspec.convert(msgspec.to_builtins(msgspec.structs.replace(config, **changes)), StackConfig)
+    return config
+
+
+def run_service(service: str, build: Callable[[Any, StackConfig, argparse.Namespace], Any], argv: list[str] | None = None,
+                extra: Callable[[argparse.ArgumentParser], None] | None = None) -> int:
+    """Open the bus, build the node, run until SIGINT/SIGTERM, then stop the node and close the bus."""
+    from common.bus import BusError, ZenohBus
+
+    args = parse_args(service, argv, extra)
+    logging.basicConfig(level=args.log_level.upper(), format=f"{service} %(levelname)s %(message)s")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    bus = None
+    try:
+        config = session_config(args)
+        bus = ZenohBus(config.bus)
+        node = build(bus, config, args)
+        if hasattr(node, "start"):
+            node.start()
+        print(f"{service}: running as {config.ns}/{config.robot} ({config.gateway.mode})", flush=True)
+        stop.wait()
+        if hasattr(node, "stop"):
+            node.stop()
+        return 0
+    except (ConfigError, ModelError, BusError, ValueError) as exc:
+        print(f"{service}: {exc}", file=sys.stderr, flush=True)
+        return 2
+    finally:
+        if bus is not None:
+            bus.close()
