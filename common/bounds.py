@@ -25,6 +25,7 @@ CONTROLLER_BOUNDS: dict[str, Bound] = {
     "damping_factor_translational": Bound(0.0, 2.0, ""),
     "damping_factor_rotational": Bound(0.0, 2.0, ""),
     "damping_factor_nullspace": Bound(0.0, 2.0, ""),
+    "damping_nullspace_min_nm_s_rad": Bound(0.0, 20.0, "N m s/rad"),
     "stiffness_filter_s": Bound(0.0, 10.0, "s"),
     "reference_filter_s": Bound(0.0, 10.0, "s"),
     "wrench_filter_s": Bound(0.0, 10.0, "s"),

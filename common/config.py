@@ -84,6 +84,8 @@ class ControllerParams(Section, kw_only=True):
     damping_factor_translational: Vec3 = msgspec.field(default_factory=lambda: [1.0, 1.0, 1.0])
     damping_factor_rotational: Vec3 = msgspec.field(default_factory=lambda: [1.0, 1.0, 1.0])
     damping_factor_nullspace: float = 1.0
+    damping_nullspace_min_nm_s_rad: float = 2.0
+    """Joint damping kept in the nullspace even at zero nullspace stiffness, so the elbow never drifts freely."""
     damping_design: DampingDesign = "inertia"
     """``inertia``: damping shaped by the Cartesian inertia (factorisation design, critical at factor 1);
     ``unit_mass``: the thesis' ``D = 2 zeta sqrt(K)``, critical only for a unit mass."""

@@ -109,6 +109,7 @@ class ControllerConfig(Message, kw_only=True):
     damping_factor_translational: Vec3 | None = None
     damping_factor_rotational: Vec3 | None = None
     damping_factor_nullspace: float | None = None
+    damping_nullspace_min_nm_s_rad: float | None = None
     damping_design: DampingDesign | None = None
     nullspace_projector: NullspaceProjector | None = None
     nullspace_target_rad: JointVec | None = None

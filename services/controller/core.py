@@ -231,6 +231,7 @@ class ImpedanceController:
             damping_factor=Z.copy(),
             stiffness_nullspace=float(Kn),
             damping_factor_nullspace=float(Zn),
+            damping_nullspace_min=p.damping_nullspace_min_nm_s_rad,
             damping_design=p.damping_design,
             nullspace_projector=p.nullspace_projector,
             coriolis=p.coriolis_compensation,
@@ -241,7 +242,7 @@ class ImpedanceController:
         twist = None if ref.twist_base is None else _vec(ref.twist_base)
         out = self.law.compute(q, dq, self._ref_filter.position_m, self._ref_filter.quat_wxyz, twist,
                                wrench_base, qn, gains)
-        guarded = self.guard.apply(out.tau_nm, p.torque_rate_limit_nm_s, dt)
+        guarded = self.guard.apply(out.tau_nm, p.torque_rate_limit_nm_s, dt, out.tau_gravity_nm)
         if guarded.non_finite:
             events.append(Event(level="error", code="non_finite_torque", seq=state.seq, stamp_ns=state.stamp_ns,
                                 source=SOURCE, message="the law gave a non-finite torque; ramping to zero"))

@@ -33,6 +33,7 @@ class Gains:
     damping_factor: np.ndarray  # (6,)
     stiffness_nullspace: float  # [N m/rad]
     damping_factor_nullspace: float
+    damping_nullspace_min: float  # [N m s/rad]
     damping_design: str  # "inertia" | "unit_mass"
     nullspace_projector: str  # "dynamic" | "static"
     coriolis: bool
@@ -49,6 +50,8 @@ class LawOutput:
     pose_error: np.ndarray
     damping_diag: np.ndarray
     wrench_task_base: np.ndarray
+    tau_gravity_nm: np.ndarray | None
+    """Model gravity torque when the controller compensates gravity (kept apart from ``tau_nm``)."""
 
 
 def _clamp_norm(v: np.ndarray, limit: float) -> np.ndarray:
@@ -130,16 +133,15 @@ class ImpedanceLaw:
             Dn = 2.0 * gains.damping_factor_nullspace * np.sqrt(Kn * M_diag)
         else:
             Dn = 2.0 * gains.damping_factor_nullspace * np.sqrt(Kn) * np.ones(self.nv)
-        tau0 = -Kn * (q - q_nullspace_rad) - Dn * dq
+        tau0 = -Kn * (q - q_nullspace_rad) - np.maximum(Dn, gains.damping_nullspace_min) * dq
         if gains.nullspace_projector == "dynamic":
             tau += tau0 - J.T @ (Lambda @ (JMinv @ tau0))
         else:
             tau += tau0 - J.T @ np.linalg.solve(J @ J.T + self.SINGULAR_EPS * self._eye6, J @ tau0)
 
+        g = None
         if gains.coriolis or gains.gravity:
             g = pin.computeGeneralizedGravity(model, data, q)
             if gains.coriolis:
                 tau += pin.nonLinearEffects(model, data, q, dq) - g
-            if gains.gravity:
-                tau += g
-        return LawOutput(tau, p.copy(), quat, e, np.diag(D).copy(), F)
+        return LawOutput(tau, p.copy(), quat, e, np.diag(D).copy(), F, g if gains.gravity else None)

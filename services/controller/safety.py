@@ -29,13 +29,20 @@ class TorqueGuard:
     def reset(self, tau_nm: np.ndarray | None = None) -> None:
         self.last_nm[:] = 0.0 if tau_nm is None else tau_nm
 
-    def apply(self, tau_nm: np.ndarray, rate_limit_nm_s: float, dt_s: float) -> GuardResult:
+    def apply(self, tau_nm: np.ndarray, rate_limit_nm_s: float, dt_s: float,
+              feedforward_nm: np.ndarray | None = None) -> GuardResult:
+        """Guard the law's torque; ``feedforward_nm`` (model gravity, a smooth function of q) is added
+        after the rate limit, so a controller that compensates gravity holds the arm from its first step."""
         non_finite = not bool(np.all(np.isfinite(tau_nm)))
+        if feedforward_nm is not None and not np.all(np.isfinite(feedforward_nm)):
+            non_finite, feedforward_nm = True, None
         target = np.zeros_like(self.last_nm) if non_finite else tau_nm
         step = rate_limit_nm_s * max(dt_s, 0.0)
         limited = np.clip(target, self.last_nm - step, self.last_nm + step)
         rate_limited = bool(np.any(limited != target))
-        clamped = np.clip(limited, -self.torque_limit_nm, self.torque_limit_nm)
-        torque_limited = bool(np.any(clamped != limited))
-        self.last_nm[:] = clamped
-        return GuardResult(clamped.copy(), rate_limited, torque_limited, non_finite)
+        total = limited if feedforward_nm is None else limited + feedforward_nm
+        clamped = np.clip(total, -self.torque_limit_nm, self.torque_limit_nm)
+        torque_limited = bool(np.any(clamped != total))
+        # What the rate limit tracks is the law's part as really sent.
+        self.last_nm[:] = clamped if feedforward_nm is None else clamped - feedforward_nm
+        return GuardResult(clamped, rate_limited, torque_limited, non_finite)
