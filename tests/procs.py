@@ -1,0 +1,82 @@
+"""Start the stack's real processes on a private loopback port, and stop them by PID."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgspec
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Stack:
+    """A router and services as separate processes; ``stop`` ends exactly those it started."""
+
+    def __init__(self, tmp_path: Path, config: dict | None = None) -> None:
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        config = dict(config or {})
+        config["bus"] = {"endpoint": self.endpoint}
+        self.config_path = tmp_path / "session.toml"
+        self.config_path.write_bytes(msgspec.toml.encode(config))
+        self.tmp = tmp_path
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._logs: list = []
+        self.env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1"}
+
+    def start(self, service: str, *args: str) -> subprocess.Popen:
+        if service == "router":
+            cmd = [sys.executable, "-m", "services.router", "--listen", self.endpoint]
+        else:
+            cmd = [sys.executable, "-m", f"services.{service}", "--config", str(self.config_path), *args]
+        log = open(self.tmp / f"{service}.log", "wb")  # noqa: SIM115 - closed with the process
+        self._logs.append(log)
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+        self.procs[service] = proc
+        if service == "router":
+            self._wait_port()
+        return proc
+
+    def _wait_port(self, timeout_s: float = 10.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", self.port)) == 0:
+                    return
+            time.sleep(0.05)
+        raise RuntimeError(f"router did not listen on {self.endpoint}")
+
+    def log(self, service: str) -> str:
+        return (self.tmp / f"{service}.log").read_text(errors="replace")
+
+    def alive(self, service: str) -> bool:
+        return self.procs[service].poll() is None
+
+    def kill(self, service: str, sig: int = signal.SIGKILL) -> None:
+        self.procs[service].send_signal(sig)
+        self.procs[service].wait(timeout=10)
+
+    def stop(self) -> None:
+        for proc in reversed(list(self.procs.values())):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+        for log in self._logs:
+            log.close()
