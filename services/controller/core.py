@@ -209,8 +209,8 @@ class ImpedanceController:
         # Filters toward the targets, with the measured dt.
         ref = self._reference
         self._ref_filter.step(_vec(ref.pose_base.position_m), _vec(ref.pose_base.quat_wxyz), p.reference_filter_s, dt)
-        K = self._stiffness.step(np.r_[p.stiffness_translational_n_m, p.stiffness_rotational_nm_rad], p.stiffness_filter_s, dt)
-        Z = self._damping.step(np.r_[p.damping_factor_translational, p.damping_factor_rotational], p.stiffness_filter_s, dt)
+        K = self._stiffness.step(_vec(p.stiffness_translational_n_m + p.stiffness_rotational_nm_rad), p.stiffness_filter_s, dt)
+        Z = self._damping.step(_vec(p.damping_factor_translational + p.damping_factor_rotational), p.stiffness_filter_s, dt)
         Kn, Zn = self._stiffness_ns.step(
             np.array([p.stiffness_nullspace_nm_rad, p.damping_factor_nullspace]), p.stiffness_filter_s, dt
         )
@@ -222,7 +222,7 @@ class ImpedanceController:
         if self._wrench.frame == "tool":
             # Fixed in the tool: re-expressed in the base every step (same point, the TCP, so only R).
             R = matrix_from_quat(quat_normalize(state.pose_tool_base.quat_wxyz))
-            wrench_target = np.r_[R @ wrench_target[:3], R @ wrench_target[3:]]
+            wrench_target = np.concatenate((R @ wrench_target[:3], R @ wrench_target[3:]))
         # Filtered in the base frame, so a change of frame never makes the wrench jump.
         wrench_base = self._wrench_filter.step(wrench_target, p.wrench_filter_s, dt).copy()
 

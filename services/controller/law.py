@@ -16,12 +16,13 @@ Every matrix inverse is a 6x6 or 7x7 solve (no per-call SVD).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
 
-from common.geometry import orientation_error, quat_from_matrix
+from common.geometry import quat_from_matrix
 from common.robot_model import TCP_SITE
 
 
@@ -54,6 +55,24 @@ class LawOutput:
     """Model gravity torque when the controller compensates gravity (kept apart from ``tau_nm``)."""
 
 
+def _quat_error(q: np.ndarray, q_d: np.ndarray) -> np.ndarray:
+    """Rotation vector of ``q * conj(q_d)`` on the shortest path (scalar maths: this runs every tick)."""
+    w1, x1, y1, z1 = q
+    w2, x2, y2, z2 = q_d
+    # q * conj(q_d), Hamilton product written out.
+    w = w1 * w2 + x1 * x2 + y1 * y2 + z1 * z2
+    x = -w1 * x2 + x1 * w2 - y1 * z2 + z1 * y2
+    y = -w1 * y2 + x1 * z2 + y1 * w2 - z1 * x2
+    z = -w1 * z2 - x1 * y2 + y1 * x2 + z1 * w2
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    s = math.sqrt(x * x + y * y + z * z)
+    if s < 1e-12:
+        return np.array([2.0 * x, 2.0 * y, 2.0 * z])
+    angle = 2.0 * math.atan2(s, w)
+    return np.array([x, y, z]) * (angle / s)
+
+
 def _clamp_norm(v: np.ndarray, limit: float) -> np.ndarray:
     n = float(np.linalg.norm(v))
     return v if n <= limit else v * (limit / n)
@@ -72,6 +91,7 @@ class ImpedanceLaw:
         self.nv = model.nv
         self._eye6 = np.eye(6)
         self._eye_n = np.eye(self.nv)
+        self._lower = np.tril_indices(self.nv, -1)
 
     def tcp_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """TCP position [m] and quaternion (w, x, y, z) in the base frame."""
@@ -102,7 +122,7 @@ class ImpedanceLaw:
 
         e = np.empty(6)
         e[:3] = _clamp_norm(p - position_ref_base_m, gains.error_clamp_translational_m)
-        e[3:] = _clamp_norm(orientation_error(quat, quat_ref_base_wxyz), gains.error_clamp_rotational_rad)
+        e[3:] = _clamp_norm(_quat_error(quat, quat_ref_base_wxyz), gains.error_clamp_rotational_rad)
         xdot = J @ dq
         if twist_ref_base is not None:
             xdot = xdot - twist_ref_base
@@ -112,7 +132,7 @@ class ImpedanceLaw:
         if need_dynamics:
             # M^-1 by ABA (Pinocchio fills the upper triangle).
             Minv = pin.computeMinverse(model, data, q)
-            Minv = np.triu(Minv) + np.triu(Minv, 1).T
+            Minv[self._lower] = Minv.T[self._lower]
             JMinv = J @ Minv
             Lambda = np.linalg.inv(JMinv @ J.T + self.SINGULAR_EPS * self._eye6)
         if gains.damping_design == "inertia":
