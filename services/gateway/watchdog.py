@@ -3,7 +3,7 @@
 At step ``k`` the newest command is *fresh* if it answers state ``k``, *late* if it answers ``k - 1``;
 either is applied. Anything older is never reapplied (a stale torque held through missed deadlines
 makes the arm run away): the step gets zero overlay, counts as *missed*, and once the last applied
-command is older than the timeout the gateway *holds* the arm until a fresh command comes back.
+command is older than the timeout the gateway *holds* the arm until a fresh or late command comes back.
 """
 
 from __future__ import annotations
@@ -45,8 +45,9 @@ class CommandSupervisor:
         else:
             kind = "missed"
         event = None
-        if self.holding and kind == "fresh":
-            # Only an answer to the current state ends a hold: the controller is demonstrably back.
+        if self.holding and kind != "missed":
+            # An answer to the current or the previous state ends a hold: the controller is back.
+            # (Requiring a fresh one kept a controller that is always one step late held for good.)
             self.holding = False
             event = "resume"
         if not self.holding and kind != "missed":
