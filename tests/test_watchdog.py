@@ -22,8 +22,8 @@ def test_hold_after_the_timeout_and_resume_on_the_next_answer():
     s.select(0, cmd(0))
     decisions = [s.select(k, cmd(0)) for k in range(1, 10)]
     events = [(k, d.event) for k, d in enumerate(decisions, start=1) if d.event]
-    assert events == [(6, "hold")]  # 5 steps (the timeout) after the last applied one
-    assert all(d.hold for d in decisions[5:])
+    assert events == [(7, "hold")]  # step 1 applied the late answer; hold 5 steps (the timeout) later, +1
+    assert all(d.hold for d in decisions[6:])
     d = s.select(10, cmd(9))  # a late answer ends the hold too
     assert d.event == "resume" and d.command is not None and not d.hold
 
