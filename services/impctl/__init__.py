@@ -1,0 +1,9 @@
+"""``impctl``: the operator's command line for the impedance stack.
+
+Reads status, sets stiffness, damping, nullspace, reference and wrench on a running controller,
+perturbs the simulated robot, follows events, and launches a local simulation (``impctl sim``).
+
+Modules: ``cli`` (argument parsing and the commands), ``build`` (pure: arguments to messages),
+``client`` (the zenoh side: confirming gets, sampling keys), ``render`` (human-readable output),
+``launcher`` (the ``sim`` launcher of separate service processes), ``errors`` (``CliError``).
+"""
