@@ -61,12 +61,17 @@ def _vec(x: list[float]) -> np.ndarray:
     return np.asarray(x, dtype=float)
 
 
-def validate_config(update: ControllerConfig, warnings: list[str]) -> ControllerConfig:
-    """Return ``update`` with every given field saturated; raise ``Rejected`` for values below minimum."""
+def _require_finite(message: Input) -> None:
+    """Raise ``Rejected`` naming the first NaN or infinite number in ``message``."""
     try:
-        check_finite(update)
+        check_finite(message)
     except InvalidMessage as exc:
         raise Rejected(str(exc)) from None
+
+
+def validate_config(update: ControllerConfig, warnings: list[str]) -> ControllerConfig:
+    """Return ``update`` with every given field saturated; raise ``Rejected`` for values below minimum."""
+    _require_finite(update)
     changes = {}
     for name, bound in CONTROLLER_BOUNDS.items():
         value = getattr(update, name)
@@ -80,10 +85,7 @@ def validate_config(update: ControllerConfig, warnings: list[str]) -> Controller
 
 def validate_reference(ref: PoseReference, warnings: list[str]) -> PoseReference:
     """Normalise the quaternion (reject a zero one) and saturate the position into the workspace sphere."""
-    try:
-        check_finite(ref)
-    except InvalidMessage as exc:
-        raise Rejected(str(exc)) from None
+    _require_finite(ref)
     quat = _vec(ref.pose_base.quat_wxyz)
     norm = float(np.linalg.norm(quat))
     if norm < 0.5 or norm > 2.0:
@@ -105,10 +107,7 @@ def validate_reference(ref: PoseReference, warnings: list[str]) -> PoseReference
 
 
 def validate_wrench(cmd: WrenchCommand, warnings: list[str]) -> WrenchCommand:
-    try:
-        check_finite(cmd)
-    except InvalidMessage as exc:
-        raise Rejected(str(exc)) from None
+    _require_finite(cmd)
     limits = [WRENCH_FORCE_MAX_N] * 3 + [WRENCH_TORQUE_MAX_NM] * 3
     wrench = saturate_symmetric("wrench", list(cmd.wrench), limits, ["N"] * 3 + ["N m"] * 3, warnings)
     return msgspec.structs.replace(cmd, wrench=wrench)

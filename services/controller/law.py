@@ -90,7 +90,6 @@ class ImpedanceLaw:
         self.frame_id = model.getFrameId(TCP_SITE)
         self.nv = model.nv
         self._eye6 = np.eye(6)
-        self._eye_n = np.eye(self.nv)
         self._lower = np.tril_indices(self.nv, -1)
 
     def tcp_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -8,6 +8,7 @@ are ground truth from the applied perturbation and the contacts.
 
 from __future__ import annotations
 
+import msgspec
 import mujoco
 import numpy as np
 
@@ -118,7 +119,7 @@ class SimRobot:
         warnings: list[str] = []
         limits = [PERTURB_FORCE_MAX_N] * 3 + [PERTURB_TORQUE_MAX_NM] * 3
         wrench = saturate_symmetric("wrench", list(p.wrench), limits, ["N"] * 3 + ["N m"] * 3, warnings)
-        self._pending_perturbations.append(Perturbation(**{**_fields(p), "wrench": wrench}))
+        self._pending_perturbations.append(msgspec.structs.replace(p, wrench=wrench))
         return warnings
 
     def _start_pending_perturbations(self) -> None:
@@ -254,6 +255,3 @@ class SimRobot:
             contact_count=self._contact_count,
         )
 
-
-def _fields(p: Perturbation) -> dict:
-    return {name: getattr(p, name) for name in p.__struct_fields__}
