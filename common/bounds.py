@@ -35,6 +35,28 @@ CONTROLLER_BOUNDS: dict[str, Bound] = {
     "error_clamp_rotational_rad": Bound(0.01, 3.1416, "rad"),
 }
 
+#: Trajectory limits: a zero or negative limit is meaningless (rejected); above the maximum, saturated.
+TRAJECTORY_BOUNDS: dict[str, Bound] = {
+    "v_max_m_s": Bound(1e-4, 1.0, "m/s"),
+    "a_max_m_s2": Bound(1e-4, 5.0, "m/s^2"),
+    "j_max_m_s3": Bound(1e-3, 100.0, "m/s^3"),
+    "omega_max_rad_s": Bound(1e-4, 2.0, "rad/s"),
+    "alpha_max_rad_s2": Bound(1e-4, 10.0, "rad/s^2"),
+    "zeta_max_rad_s3": Bound(1e-3, 200.0, "rad/s^3"),
+    "position_tolerance_m": Bound(1e-5, 0.5, "m"),
+    "rotation_tolerance_rad": Bound(1e-5, 1.0, "rad"),
+    "settle_timeout_s": Bound(0.0, 600.0, "s"),
+}
+
+#: Overlay limits (spiral and circle search motions).
+OVERLAY_BOUNDS: dict[str, Bound] = {
+    "radius_m": Bound(1e-4, 0.2, "m"),
+    "speed_m_s": Bound(1e-4, 0.2, "m/s"),
+    "ring_spacing_m": Bound(1e-4, 0.05, "m"),
+    "turns": Bound(1e-3, 1000.0, ""),
+    "fade_s": Bound(0.0, 10.0, "s"),
+}
+
 #: Commanded wrench limits, symmetric: force [N] and torque [N m].
 WRENCH_FORCE_MAX_N = 60.0
 WRENCH_TORQUE_MAX_NM = 15.0

@@ -119,6 +119,36 @@ class ControllerParams(Section, kw_only=True):
         return ControllerConfig(**msgspec.structs.asdict(self))
 
 
+class TrajectoryParams(Section, kw_only=True):
+    """Defaults of the trajectory generator; a goal overrides any limit for itself."""
+
+    profile: Literal["trapezoid", "jerk"] = "trapezoid"
+    sync: bool = True
+    v_max_m_s: Positive = 0.2
+    a_max_m_s2: Positive = 0.5
+    j_max_m_s3: Positive = 5.0
+    omega_max_rad_s: Positive = 0.5
+    alpha_max_rad_s2: Positive = 1.0
+    zeta_max_rad_s3: Positive = 10.0
+    position_tolerance_m: Positive = 0.01
+    rotation_tolerance_rad: Positive = 0.05
+    settle_timeout_s: NonNegative = 5.0
+    singularity_warning_sigma: NonNegative = 0.05
+    """Warn when the smallest singular value of the 6x7 Jacobian along the path falls below this."""
+    ik_check_points: Annotated[int, Meta(ge=1, le=200)] = 12
+    """Poses along the path checked by inverse kinematics (joint limits included) before a goal is accepted."""
+    idle_status_every: Annotated[int, Meta(ge=1)] = 100
+    """While idle, status is published every this many steps."""
+
+    def __post_init__(self) -> None:
+        from common.bounds import TRAJECTORY_BOUNDS
+
+        for name, bound in TRAJECTORY_BOUNDS.items():
+            value = getattr(self, name)
+            if not bound.minimum <= value <= bound.maximum:
+                raise ValueError(f"{name} = {value:g} {bound.unit} is outside {bound.minimum:g}..{bound.maximum:g}")
+
+
 class StackConfig(Section, kw_only=True):
     """The root of a session's configuration."""
 
@@ -128,6 +158,7 @@ class StackConfig(Section, kw_only=True):
     tool: ToolConfig = msgspec.field(default_factory=ToolConfig)
     gateway: GatewayConfig = msgspec.field(default_factory=GatewayConfig)
     controller: ControllerParams = msgspec.field(default_factory=ControllerParams)
+    trajectory: TrajectoryParams = msgspec.field(default_factory=TrajectoryParams)
 
     def __post_init__(self) -> None:
         try:

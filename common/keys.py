@@ -76,6 +76,22 @@ class Keys:
         return self.key("clock", "ack")
 
     @property
+    def trajectory_goal(self) -> str:
+        return self.key("trajectory", "goal")
+
+    @property
+    def trajectory_cancel(self) -> str:
+        return self.key("trajectory", "cancel")
+
+    @property
+    def trajectory_overlay(self) -> str:
+        return self.key("trajectory", "overlay")
+
+    @property
+    def trajectory_status(self) -> str:
+        return self.key("trajectory", "status")
+
+    @property
     def events(self) -> str:
         return f"{self.prefix}/events"
 

@@ -186,6 +186,106 @@ class Event(Message, kw_only=True):
     message: str = ""
 
 
+# -- trajectory generator -------------------------------------------------------------------------
+
+TrajectoryProfile = Literal["trapezoid", "jerk"]
+GoalFrame = Literal["base", "relative_base", "relative_tool"]
+
+
+class TrajectoryGoal(Message, kw_only=True):
+    """A goal for the TCP, by put (or confirming get) on ``<ns>/<robot>/trajectory/goal``.
+
+    ``frame``: ``base``: ``pose`` is the target in the base frame; ``relative_base``: a displacement of the
+    current reference, its translation and rotation both expressed in the base frame; ``relative_tool``:
+    the same, expressed in the tool frame of the current reference. Limits left out take the configured
+    defaults; they bound the path speed [m/s], acceleration [m/s^2] and jerk [m/s^3] along the straight
+    line, and the angular rate, acceleration and jerk of the slerp about its fixed axis.
+    """
+
+    goal_id: str = ""
+    pose: Pose
+    frame: GoalFrame = "base"
+    profile: TrajectoryProfile = "trapezoid"
+    sync: bool = True
+    """Translation and rotation start and end together: the shorter is stretched to the longer."""
+    v_max_m_s: float | None = None
+    a_max_m_s2: float | None = None
+    j_max_m_s3: float | None = None
+    omega_max_rad_s: float | None = None
+    alpha_max_rad_s2: float | None = None
+    zeta_max_rad_s3: float | None = None
+    """Rotational jerk limit (``jerk`` profile only)."""
+    position_tolerance_m: float | None = None
+    rotation_tolerance_rad: float | None = None
+    settle_timeout_s: float | None = None
+    """After the planned time, how long the measured pose may take to come within tolerance."""
+
+
+class TrajectoryCancel(Message, kw_only=True):
+    """Stop the motion within its limits (and fade out overlays), on ``<ns>/<robot>/trajectory/cancel``."""
+
+    goal_id: str = ""
+    """Only this goal; empty: whatever is running."""
+    motion: bool = True
+    overlays: bool = True
+
+
+OverlayKind = Literal["spiral", "circle"]
+
+
+class TrajectoryOverlay(Message, kw_only=True):
+    """A periodic search motion added on top of the goal motion, on ``<ns>/<robot>/trajectory/overlay``.
+
+    ``spiral``: Archimedean, ``r = ring_spacing_m * phi / (2 pi)`` out to ``radius_m``, at path speed
+    ``speed_m_s``; with ``spiral_back`` it winds back in to the centre, else it holds the last point
+    until cancelled. ``circle``: radius ``radius_m`` about the start point, entered along a smooth
+    radial ramp, for ``turns`` turns (None: until cancelled). The plane is normal to ``normal`` given
+    in the base frame or in the tool frame at the overlay's start. Both fade in and out over ``fade_s``.
+    """
+
+    overlay_id: str = ""
+    kind: OverlayKind
+    radius_m: float
+    speed_m_s: float
+    ring_spacing_m: float | None = None
+    normal: Vec3 = msgspec.field(default_factory=lambda: [0.0, 0.0, 1.0])
+    frame: Literal["base", "tool"] = "tool"
+    spiral_back: bool = False
+    turns: float | None = None
+    fade_s: float = 0.5
+
+
+TrajectoryState = Literal["idle", "moving", "settling", "done", "cancelled", "rejected", "timeout", "preempted"]
+
+
+class TrajectoryStatus(Message, kw_only=True):
+    """On ``<ns>/<robot>/trajectory/status``: every step while a goal or overlay runs, then every 100th.
+
+    A goal is ``done`` only when its planned time is up and the measured pose is within its tolerances;
+    ``timeout`` when it is not within ``settle_timeout_s`` after that; ``preempted`` when another source
+    wrote the controller's reference meanwhile.
+    """
+
+    goal_id: str
+    state: TrajectoryState
+    reason: str = ""
+    profile: TrajectoryProfile = "trapezoid"
+    time_elapsed_s: float = 0.0
+    time_total_s: float = 0.0
+    progress_time: float = 0.0
+    """Elapsed over planned time, 0..1."""
+    progress_path: float = 0.0
+    """Share of the translational path (or of the rotation angle, for pure rotations) covered, 0..1."""
+    error_position_m: float = 0.0
+    """Distance of the measured TCP from the goal [m]."""
+    error_rotation_rad: float = 0.0
+    reference_base: Pose | None = None
+    twist_base: Vec6 | None = None
+    overlay_id: str = ""
+    overlay_state: Literal["off", "fading_in", "on", "fading_out"] = "off"
+    warnings: list[str] = msgspec.field(default_factory=list)
+
+
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     RobotState,
     JointTorqueCommand,
@@ -197,4 +297,8 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     SimTruth,
     TickAck,
     Event,
+    TrajectoryGoal,
+    TrajectoryCancel,
+    TrajectoryOverlay,
+    TrajectoryStatus,
 )

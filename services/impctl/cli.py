@@ -8,6 +8,7 @@ usage errors, 130 when interrupted.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import queue
@@ -25,6 +26,9 @@ from services.impctl import build, render
 from services.impctl.errors import CliError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+#: Modules that add their own commands: each has ``register(command)``, where ``command(name, func, help,
+#: description=None)`` returns the sub-parser to add arguments to (see ``build_parser``).
+COMMAND_MODULES: tuple[str, ...] = ("services.impctl.cmd_trajectory",)
 BODIES = ("tcp", "tool", *(f"link{i}" for i in range(1, 8)))
 
 
@@ -162,6 +166,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive, metavar="S", help="stop by itself after S seconds")
     p.add_argument("--start-timeout", type=_positive, default=30.0, metavar="S",
                    help="how long services may take to come up (default: %(default)s)")
+    for module_name in COMMAND_MODULES:
+        importlib.import_module(module_name).register(command)
     return parser
 
 
