@@ -57,6 +57,21 @@ OVERLAY_BOUNDS: dict[str, Bound] = {
     "fade_s": Bound(0.0, 10.0, "s"),
 }
 
+#: Force/torque estimator settings (``[ft]`` and ``ft/zero``): below the minimum rejected, above saturated.
+#: The observer gain is exactly discretised, so any gain is stable; above 1e4 1/s it is deadbeat at 10 kHz.
+FT_BOUNDS: dict[str, Bound] = {
+    "observer_gain_1_s": Bound(0.1, 1.0e4, "1/s"),
+    "filter_force_s": Bound(0.0, 10.0, "s"),
+    "filter_torque_s": Bound(0.0, 10.0, "s"),
+    "deadband_force_n": Bound(0.0, 50.0, "N"),
+    "deadband_torque_nm": Bound(0.0, 10.0, "N m"),
+    "damping_sigma_start": Bound(0.0, 1.0, ""),
+    "damping_max": Bound(0.0, 1.0, ""),
+    "condition_max": Bound(1.0, 1.0e6, ""),
+    "zero_window_s": Bound(0.0, 10.0, "s"),
+    "window_s": Bound(0.0, 10.0, "s"),
+}
+
 #: Commanded wrench limits, symmetric: force [N] and torque [N m].
 WRENCH_FORCE_MAX_N = 60.0
 WRENCH_TORQUE_MAX_NM = 15.0

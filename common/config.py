@@ -60,7 +60,8 @@ class GatewayConfig(Section, kw_only=True):
     gravity_compensation: bool = True
     """The robot compensates gravity itself, as the iiwa does; the controller then sends the overlay only."""
     initial_q_rad: JointVec = msgspec.field(default_factory=lambda: list(WORKING_POSE_RAD))
-    scene: Literal["table", "empty"] = "table"
+    scene: Literal["table", "empty", "block"] = "table"
+    """``table``: a table top at z = 0.20 m; ``empty``: the arm alone; ``block``: a fixed block, face at x = 0.60 m."""
     joint_damping_nm_s_rad: NonNegative = 0.0
     """Viscous joint friction in the simulator (a real-robot-like option; zero by default)."""
     joint_frictionloss_nm: NonNegative = 0.0
@@ -98,6 +99,7 @@ class ControllerParams(Section, kw_only=True):
     """Off when the robot compensates gravity itself (the iiwa, and the sim gateway by default)."""
     stiffness_filter_s: float = 0.1
     reference_filter_s: float = 0.05
+    """Low-pass on step references (no twist); a reference with a twist (a trajectory sample) passes unfiltered."""
     wrench_filter_s: float = 0.1
     nullspace_filter_s: float = 0.5
     torque_rate_limit_nm_s: float = 1000.0
@@ -149,6 +151,67 @@ class TrajectoryParams(Section, kw_only=True):
                 raise ValueError(f"{name} = {value:g} {bound.unit} is outside {bound.minimum:g}..{bound.maximum:g}")
 
 
+class FtParams(Section, kw_only=True):
+    """The force/torque estimator: external joint torques mapped to the wrench the environment applies at the TCP."""
+
+    torque_source: Literal["observer", "robot"] = "observer"
+    """``observer``: the generalised-momentum observer on measured torques (simulation, or a robot that supplies
+    no estimate); ``robot``: the robot's own ``tau_external_nm`` (FRI). In simulation that field is ground truth,
+    so it must stay ``observer`` there."""
+    observer_beside_robot: bool = True
+    """With ``torque_source = "robot"``: run the observer as well and publish its torques beside the robot's."""
+    observer_gain_1_s: float = 100.0
+    """Observer bandwidth K [1/s]: the estimate follows the true external torque as 1 / (1 + s / K)."""
+    filter_force_s: float = 0.01
+    """Time constant of the first-order low-pass on the force [s] (0: off)."""
+    filter_torque_s: float = 0.01
+    deadband_force_n: float = 0.0
+    """Forces below this norm read zero; above twice it they pass unchanged (a continuous ramp between) [N]."""
+    deadband_torque_nm: float = 0.0
+    damping_sigma_start: float = 0.05
+    """The pseudo-inverse is damped once the Jacobian's smallest singular value falls below this."""
+    damping_max: float = 0.05
+    """Damping lambda at an exact singularity; it grows smoothly from 0 at ``damping_sigma_start``."""
+    condition_max: float = 30.0
+    """Above this Jacobian condition number the estimate is flagged unreliable."""
+    zero_window_s: float = 0.1
+    """Default averaging window of a bias reset [s]."""
+
+    def __post_init__(self) -> None:
+        from common.bounds import FT_BOUNDS
+
+        for name, bound in FT_BOUNDS.items():
+            if name in self.__struct_fields__:
+                value = getattr(self, name)
+                if not bound.minimum <= value <= bound.maximum:
+                    unit = f" {bound.unit}" if bound.unit else ""
+                    raise ValueError(f"{name} = {value:g}{unit} is outside {bound.minimum:g}..{bound.maximum:g}{unit}")
+
+
+class RecorderParams(Section, kw_only=True):
+    """The session recorder (MCAP): what it subscribes to, where files go, when they are split."""
+
+    directory: str = "recordings"
+    """Where files land (relative paths are relative to the working directory)."""
+    key_exprs: list[str] = msgspec.field(default_factory=lambda: ["{prefix}/**"])
+    """Zenoh key expressions to record; ``{prefix}`` is ``<ns>/<robot>``."""
+    record_queries: bool = True
+    """Also record the payload of every get that carries one (confirmed inputs) on its key, without answering it."""
+    stream_keys: list[str] = msgspec.field(
+        default_factory=lambda: ["robot/state", "robot/command", "controller/status", "sim/truth", "clock/ack", "ft/wrench"])
+    """Keys (relative to the prefix) that carry one message per step per source: their seq gaps are counted."""
+    split_size_mb: NonNegative = 0.0
+    """Start a new file once this many MB are written (0: never)."""
+    split_duration_s: NonNegative = 0.0
+    """Start a new file after this many seconds of wall time (0: never)."""
+    chunk_size_bytes: Annotated[int, Meta(ge=1024, le=64 * 1024 * 1024)] = 1024 * 1024
+    chunk_flush_s: Annotated[float, Meta(gt=0.0, le=60.0)] = 0.5
+    """A chunk is written at least this often, so a killed recorder loses at most about this much."""
+    compression: Literal["zstd", "none"] = "zstd"
+    transforms_rate_hz: Annotated[float, Meta(ge=0.0, le=1000.0)] = 50.0
+    """Rate of the derived Foxglove frame-transform and arm-scene channels (0: none)."""
+
+
 class StackConfig(Section, kw_only=True):
     """The root of a session's configuration."""
 
@@ -159,6 +222,8 @@ class StackConfig(Section, kw_only=True):
     gateway: GatewayConfig = msgspec.field(default_factory=GatewayConfig)
     controller: ControllerParams = msgspec.field(default_factory=ControllerParams)
     trajectory: TrajectoryParams = msgspec.field(default_factory=TrajectoryParams)
+    ft: FtParams = msgspec.field(default_factory=FtParams)
+    recorder: RecorderParams = msgspec.field(default_factory=RecorderParams)
 
     def __post_init__(self) -> None:
         try:

@@ -92,6 +92,14 @@ class Keys:
         return self.key("trajectory", "status")
 
     @property
+    def ft_wrench(self) -> str:
+        return self.key("ft", "wrench")
+
+    @property
+    def ft_zero(self) -> str:
+        return self.key("ft", "zero")
+
+    @property
     def events(self) -> str:
         return f"{self.prefix}/events"
 

@@ -286,6 +286,60 @@ class TrajectoryStatus(Message, kw_only=True):
     warnings: list[str] = msgspec.field(default_factory=list)
 
 
+# -- force/torque estimator ----------------------------------------------------------------------
+
+FtTorqueSource = Literal["observer", "robot"]
+
+
+class FtWrench(Message, kw_only=True):
+    """The estimated external wrench at the TCP, every step on ``<ns>/<robot>/ft/wrench``.
+
+    Sign: the wrench the environment applies to the tool (as ``wrench_external``), so pressing the tool
+    down on a table reads a positive base-frame z force. Both wrenches are taken about the TCP;
+    ``_tool_base`` has base-frame components, ``_tool_tool`` tool-frame components. ``seq`` and
+    ``stamp_ns`` are those of the robot state the estimate belongs to.
+    """
+
+    wrench_tool_base: Vec6
+    """Bias removed, low-passed and deadbanded [N, N m]."""
+    wrench_tool_tool: Vec6
+    wrench_raw_tool_base: Vec6
+    """Straight from the mapping of ``tau_external_nm``: no bias, filter or deadband."""
+    bias_tool_base: Vec6
+    """Subtracted from the raw wrench since the last zeroing (``ft/zero``)."""
+    bias_seq: Seq = 0
+    """The step at which the bias was taken; 0 while it never was."""
+    zeroing: bool = False
+    """A zeroing window is running: the bias changes when it ends."""
+    tau_external_nm: JointVec
+    """External joint torque that was mapped: the observer's, or the robot's own estimate [N m]."""
+    torque_source: FtTorqueSource = "observer"
+    tau_external_observer_nm: JointVec | None = None
+    """The observer's estimate run beside the robot's (``torque_source = "robot"``), else None [N m]."""
+    tau_residual_nm: float = 0.0
+    """Norm of the part of ``tau_external_nm`` that no wrench at the tool explains (contact elsewhere on
+    the arm, or model error) [N m]."""
+    condition_number: float
+    """Quality: condition number of the TCP Jacobian (largest over smallest singular value, capped at 1e12)."""
+    sigma_min: float
+    """Smallest singular value of the TCP Jacobian: joint-torque errors reach the wrench amplified by 1/sigma_min."""
+    damping: float = 0.0
+    """Damping lambda of the pseudo-inverse this step (0 away from singularities)."""
+    reliable: bool
+    """False near a singularity (``condition_number`` above ``[ft] condition_max``) and while the observer settles."""
+
+
+class FtZero(Message, kw_only=True):
+    """Reset the bias, by put (or confirming get) on ``<ns>/<robot>/ft/zero``.
+
+    From the step after ``seq`` on, the raw wrench is averaged over ``window_s`` (None: the configured
+    ``[ft] zero_window_s``; 0: that one step) and subtracted from then on; ``clear`` sets the bias to zero.
+    """
+
+    window_s: float | None = None
+    clear: bool = False
+
+
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     RobotState,
     JointTorqueCommand,
@@ -301,4 +355,6 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     TrajectoryCancel,
     TrajectoryOverlay,
     TrajectoryStatus,
+    FtWrench,
+    FtZero,
 )

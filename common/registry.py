@@ -9,6 +9,8 @@ from common.messages import (
     ControllerConfig,
     ControllerStatus,
     Event,
+    FtWrench,
+    FtZero,
     JointTorqueCommand,
     Message,
     Perturbation,
@@ -37,6 +39,8 @@ KEY_TYPES: dict[str, type[Message]] = {
     "trajectory/cancel": TrajectoryCancel,
     "trajectory/overlay": TrajectoryOverlay,
     "trajectory/status": TrajectoryStatus,
+    "ft/wrench": FtWrench,
+    "ft/zero": FtZero,
     "events": Event,
 }
 

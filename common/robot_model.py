@@ -17,6 +17,7 @@ from common.config import ToolConfig
 MODEL_DIR = Path(__file__).resolve().parent / "models" / "iiwa14"
 ROBOT_XML = MODEL_DIR / "iiwa14.xml"
 SCENE_XML = MODEL_DIR / "scene.xml"
+BLOCK_SCENE_XML = MODEL_DIR / "scene_block.xml"
 
 JOINT_NAMES = tuple(f"joint{i}" for i in range(1, 8))
 LINK_NAMES = tuple(f"link{i}" for i in range(1, 8))
@@ -71,7 +72,7 @@ def load_mujoco(tool: ToolConfig | None = None, options: SimOptions | None = Non
     """Compile the simulated plant: the scene (or the robot alone) with the configured tool."""
     tool = tool or ToolConfig()
     options = options or SimOptions()
-    path = SCENE_XML if options.scene == "table" else ROBOT_XML
+    path = {"table": SCENE_XML, "block": BLOCK_SCENE_XML}.get(options.scene, ROBOT_XML)
     spec = _spec(path, tool)
     for name in JOINT_NAMES:
         joint = spec.joint(name)

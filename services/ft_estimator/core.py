@@ -1,0 +1,256 @@
+"""The force/torque estimator's pure core: robot states in, the external wrench at the TCP out.
+
+No sockets, no clock, no globals: the same states give the same estimates, so a recording can be
+re-run through it offline. Each step:
+
+1. external joint torques: the momentum observer (``observer.py``) on the measured joint torques, or
+   the robot's own estimate (``[ft] torque_source = "robot"``, FRI), optionally with the observer beside it;
+2. the wrench at the TCP by the damped pseudo-inverse of ``J^T`` (``mapping.py``), with the Jacobian's
+   condition number as its quality figure;
+3. minus the bias (base frame), a first-order low-pass and a deadband (``filters.py``);
+4. re-expressed in the tool frame (same point, the TCP: only the rotation changes).
+
+Sign: the wrench the environment applies to the tool (``common.messages``, conventions). A bias reset
+(``FtZero``) averages the raw wrench over a window; it takes effect at the first state after its
+``seq``, like every input of the stack.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import msgspec
+import numpy as np
+import pinocchio as pin
+
+from common.bounds import FT_BOUNDS, OutOfBounds, saturate
+from common.codec import InvalidMessage, check_finite
+from common.config import FtParams
+from common.messages import Event, FtWrench, FtZero, RobotState
+from common.robot_model import TCP_SITE
+from services.ft_estimator.filters import LowPass, deadband
+from services.ft_estimator.mapping import wrench_from_torques
+from services.ft_estimator.observer import MomentumObserver
+
+SOURCE = "ft_estimator"
+#: The observer is trusted after this many time constants 1/K (99.3% of a step).
+WARMUP_TIME_CONSTANTS = 5.0
+#: A longer gap between two states restarts the momentum balance (the estimate is kept) [s].
+MAX_GAP_S = 0.1
+
+
+class Rejected(ValueError):
+    """An input that was not applied; the message says why."""
+
+
+@dataclass
+class FtStepResult:
+    wrench: FtWrench
+    events: list[Event] = field(default_factory=list)
+
+
+@dataclass
+class _ZeroWindow:
+    """A running bias reset: the raw wrench summed from ``start_ns`` on, for ``window_s``."""
+
+    window_s: float
+    start_ns: int | None = None
+    total: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    count: int = 0
+
+
+def validate_zero(request: FtZero, warnings: list[str]) -> FtZero:
+    """Reject non-finite or negative windows; saturate a window above its maximum, with a warning."""
+    try:
+        check_finite(request)
+    except InvalidMessage as exc:
+        raise Rejected(str(exc)) from None
+    if request.window_s is None:
+        return request
+    try:
+        window = saturate("window_s", request.window_s, FT_BOUNDS["window_s"], warnings)
+    except OutOfBounds as exc:
+        raise Rejected(str(exc)) from None
+    return msgspec.structs.replace(request, window_s=window)
+
+
+class FtEstimator:
+    """``submit`` bias resets, ``step`` on every robot state, in order."""
+
+    def __init__(self, pin_model, params: FtParams | None = None) -> None:
+        self.model = pin_model
+        self.data = pin_model.createData()
+        self.frame_id = pin_model.getFrameId(TCP_SITE)
+        self.params = params or FtParams()
+        p = self.params
+        self._time_constants_s = np.array([p.filter_force_s] * 3 + [p.filter_torque_s] * 3)
+        self._observer_runs = p.torque_source == "observer" or p.observer_beside_robot
+        self.observer = MomentumObserver(pin_model.nv)
+        self.filter = LowPass(6)
+        self._pending: list[FtZero] = []
+        self.reset()
+
+    def reset(self) -> None:
+        """Start afresh (a restarted gateway): observer, filter, bias and timing."""
+        self.observer.reset()
+        self.filter.reset()
+        self.bias_tool_base = np.zeros(6)
+        self.bias_seq = 0
+        self._zero: _ZeroWindow | None = None
+        self._last_seq: int | None = None
+        self._last_stamp_ns: int | None = None
+        self._last_result: FtStepResult | None = None
+        self._observed_s = 0.0
+        self._singular = False
+
+    # -- inputs ---------------------------------------------------------------------------------
+
+    def submit(self, request: FtZero) -> list[str]:
+        """Validate a bias reset and queue it. Returns warnings; raises ``Rejected``."""
+        if not isinstance(request, FtZero):
+            raise Rejected(f"unsupported input type {type(request).__name__}")
+        warnings: list[str] = []
+        request = validate_zero(request, warnings)
+        last = self._last_result
+        if last is not None and not last.wrench.reliable:
+            warnings.append(f"zeroing while the estimate is unreliable (Jacobian condition "
+                            f"{last.wrench.condition_number:.3g}): the bias may be poor")
+        self._pending.append(request)
+        return warnings
+
+    def _apply_pending(self, state: RobotState, events: list[Event]) -> None:
+        keep = []
+        for request in self._pending:
+            if request.seq < state.seq or request.seq == 0:
+                if request.clear:
+                    self._set_bias(np.zeros(6), state, events, "bias cleared")
+                    self._zero = None
+                else:
+                    window = self.params.zero_window_s if request.window_s is None else request.window_s
+                    self._zero = _ZeroWindow(window)
+            else:
+                keep.append(request)
+        self._pending = keep
+
+    def _set_bias(self, bias: np.ndarray, state: RobotState, events: list[Event], what: str) -> None:
+        # The filter holds (raw - old bias): shift it so the output takes the new bias at once, without a ramp.
+        self.filter.value += self.bias_tool_base - bias
+        self.bias_tool_base = bias
+        self.bias_seq = state.seq
+        f, t = bias[:3], bias[3:]
+        events.append(Event(level="info", code="ft_zeroed", seq=state.seq, stamp_ns=state.stamp_ns, source=SOURCE,
+                            message=f"{what}: force [{f[0]:.3f}, {f[1]:.3f}, {f[2]:.3f}] N, "
+                                    f"torque [{t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}] N m (base frame)"))
+
+    def _zero_step(self, raw: np.ndarray, state: RobotState, events: list[Event]) -> None:
+        z = self._zero
+        if z is None:
+            return
+        if z.start_ns is None:
+            z.start_ns = state.stamp_ns
+        z.total += raw
+        z.count += 1
+        if (state.stamp_ns - z.start_ns) * 1e-9 >= z.window_s - 1e-12:
+            self._set_bias(z.total / z.count, state, events, f"bias taken over {z.count} steps")
+            self._zero = None
+
+    # -- the estimation step --------------------------------------------------------------------
+
+    def step(self, state: RobotState) -> FtStepResult:
+        """The estimate for ``state``; a repeated state gets the same answer again."""
+        events: list[Event] = []
+        if self._last_seq is not None and state.seq <= self._last_seq:
+            if state.seq == self._last_seq and self._last_result is not None:
+                return FtStepResult(self._last_result.wrench)
+            self.reset()  # the robot's clock went back: a restarted gateway
+            events.append(Event(level="info", code="ft_restarted", seq=state.seq, stamp_ns=state.stamp_ns,
+                                source=SOURCE, message="robot state went back in time: estimator restarted"))
+        self._apply_pending(state, events)
+        p = self.params
+
+        if self._last_stamp_ns is None:
+            dt = state.sample_time_s
+        else:
+            dt = (state.stamp_ns - self._last_stamp_ns) * 1e-9
+            if dt > MAX_GAP_S or dt <= 0.0:
+                self.observer.reanchor()
+                events.append(Event(level="warning", code="ft_gap", seq=state.seq, stamp_ns=state.stamp_ns, source=SOURCE,
+                                    message=f"{dt * 1e3:.1f} ms between robot states: momentum balance restarted"))
+                dt = state.sample_time_s
+        self._last_seq, self._last_stamp_ns = state.seq, state.stamp_ns
+
+        q = np.asarray(state.q_rad, dtype=float)
+        dq = np.asarray(state.dq_rad_s, dtype=float)
+        model, data = self.model, self.data
+        # M (upper triangle), C, g and the joint Jacobians in one pass, then the TCP frame.
+        pin.computeAllTerms(model, data, q, dq)
+        pin.updateFramePlacement(model, data, self.frame_id)
+        # LOCAL_WORLD_ALIGNED: the TCP's twist with base axes, so J^T F takes F about the TCP in base axes.
+        J = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
+        R_base_tool = data.oMf[self.frame_id].rotation
+
+        tau_observer = None
+        if self._observer_runs:
+            M = np.triu(data.M) + np.triu(data.M, 1).T
+            beta = data.g - data.C.T @ dq
+            tau_observer = self.observer.update(M @ dq, beta, np.asarray(state.tau_measured_nm, dtype=float),
+                                                dt, p.observer_gain_1_s).copy()
+            self._observed_s += dt
+        if p.torque_source == "robot":
+            tau_ext = np.asarray(state.tau_external_nm, dtype=float)
+            warmed = True
+        else:
+            tau_ext = tau_observer
+            warmed = self._observed_s >= WARMUP_TIME_CONSTANTS / p.observer_gain_1_s
+
+        mapped = wrench_from_torques(J, tau_ext, p.damping_sigma_start, p.damping_max)
+        raw = mapped.wrench
+        if not np.all(np.isfinite(raw)):
+            # Cannot happen with finite inputs; if it ever does, never publish it and start the observer afresh.
+            self.observer.reset()
+            self.filter.reset()
+            self._observed_s = 0.0
+            events.append(Event(level="error", code="non_finite_estimate", seq=state.seq, stamp_ns=state.stamp_ns,
+                                source=SOURCE, message="the estimate was not finite: observer restarted"))
+            raw = np.zeros(6)
+        self._zero_step(raw, state, events)
+        filtered = self.filter.step(raw - self.bias_tool_base, self._time_constants_s, dt)
+        force = deadband(filtered[:3], p.deadband_force_n)
+        torque = deadband(filtered[3:], p.deadband_torque_nm)
+        # Same point (the TCP), other axes: only the rotation changes.
+        force_tool, torque_tool = R_base_tool.T @ force, R_base_tool.T @ torque
+
+        singular = mapped.condition_number > p.condition_max
+        if singular != self._singular:
+            self._singular = singular
+            if singular:
+                events.append(Event(level="warning", code="ft_unreliable", seq=state.seq, stamp_ns=state.stamp_ns,
+                                    source=SOURCE, message=f"Jacobian condition {mapped.condition_number:.3g} above "
+                                    f"{p.condition_max:g} (near a singularity): the wrench estimate is unreliable"))
+            else:
+                events.append(Event(level="info", code="ft_reliable", seq=state.seq, stamp_ns=state.stamp_ns,
+                                    source=SOURCE, message=f"Jacobian condition {mapped.condition_number:.3g} back "
+                                    f"below {p.condition_max:g}: the wrench estimate is reliable again"))
+
+        wrench = FtWrench(
+            seq=state.seq,
+            stamp_ns=state.stamp_ns,
+            source=SOURCE,
+            wrench_tool_base=[*force.tolist(), *torque.tolist()],
+            wrench_tool_tool=[*force_tool.tolist(), *torque_tool.tolist()],
+            wrench_raw_tool_base=raw.tolist(),
+            bias_tool_base=self.bias_tool_base.tolist(),
+            bias_seq=self.bias_seq,
+            zeroing=self._zero is not None or any(not r.clear for r in self._pending),
+            tau_external_nm=tau_ext.tolist(),
+            torque_source=p.torque_source,
+            tau_external_observer_nm=tau_observer.tolist() if p.torque_source == "robot" and tau_observer is not None
+            else None,
+            tau_residual_nm=mapped.tau_residual_nm,
+            condition_number=mapped.condition_number,
+            sigma_min=mapped.sigma_min,
+            damping=mapped.damping,
+            reliable=warmed and not singular,
+        )
+        self._last_result = FtStepResult(wrench, events)
+        return self._last_result

@@ -1,0 +1,85 @@
+"""The force/torque estimator's thin node: binds the core to the bus.
+
+Reads ``robot/state`` and ``ft/zero`` (put, or a get carrying the request, which confirms it);
+writes ``ft/wrench`` every state and ``events``. The estimate runs inside the state callback, so states
+are handled one by one, in order, with no thread hop. When the session lists ``ft_estimator`` among
+``[gateway] lockstep_participants``, it acknowledges every state on ``clock/ack`` after publishing its
+estimate, so a lockstep recording holds the estimate of every step.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+
+from common.bus import Bus
+from common.codec import InvalidMessage, decode, encode
+from common.config import StackConfig
+from common.events import EventSink
+from common.keys import Keys
+from common.messages import FtZero, RobotState, TickAck
+from common.robot_model import load_pinocchio
+from services.ft_estimator.core import SOURCE, FtEstimator, Rejected
+
+
+class FtEstimatorNode:
+    def __init__(self, bus: Bus, config: StackConfig, *, pin_model=None) -> None:
+        self.keys = Keys(config.ns, config.robot)
+        self.core = FtEstimator(pin_model or load_pinocchio(config.tool), config.ft)
+        self.events = EventSink(bus, self.keys, SOURCE)
+        self.ack = config.gateway.mode == "lockstep" and SOURCE in config.gateway.lockstep_participants
+        self._lock = threading.Lock()
+        self.steps = 0
+        self._put_wrench = bus.publisher(self.keys.ft_wrench)
+        self._put_ack = bus.publisher(self.keys.clock_ack, control=True)
+        bus.subscribe(self.keys.ft_zero, self._on_zero)
+        bus.queryable(self.keys.ft_zero, self._on_zero_query)
+        bus.subscribe(self.keys.state, self._on_state)
+        bus.declare_token(self.keys.alive(SOURCE))
+
+    def _submit(self, key: str, payload: bytes) -> list[str] | str:
+        """Decode, validate and queue a bias reset; returns its warnings, or the reason it was rejected."""
+        try:
+            request = decode(payload, FtZero) if payload else FtZero()
+            with self._lock:
+                warnings = self.core.submit(request)
+        except (InvalidMessage, Rejected) as exc:
+            reason = f"{exc}; nothing was applied"
+            self.events.emit("error", "rejected", reason, key=key)
+            return reason
+        for warning in warnings:
+            self.events.emit("warning", "saturated" if "saturated" in warning else "ft_warning", warning, key=key,
+                             seq=request.seq)
+        return warnings
+
+    def _on_zero(self, key: str, payload: bytes) -> None:
+        self._submit(key, payload)
+
+    def _on_zero_query(self, key: str, payload: bytes | None) -> bytes:
+        """A get with or without a request zeroes; the reply confirms it is queued (or says why not)."""
+        result = self._submit(key, payload or b"")
+        if isinstance(result, str):
+            raise ValueError(result)
+        return json.dumps({"accepted": True, "warnings": result}).encode()
+
+    def _on_state(self, key: str, payload: bytes) -> None:
+        try:
+            state = decode(payload, RobotState)
+        except InvalidMessage as exc:
+            self.events.emit("error", "rejected", str(exc), key=key)
+            return
+        try:
+            with self._lock:
+                result = self.core.step(state)
+                self.steps += 1
+        except Exception as exc:  # noqa: BLE001 - an estimator fault must never take the process down
+            self.events.emit("error", "ft_step_failed", f"{type(exc).__name__}: {exc}; estimator restarted",
+                             key=key, seq=state.seq, stamp_ns=state.stamp_ns)
+            with self._lock:
+                self.core.reset()
+        else:
+            self._put_wrench(encode(result.wrench))
+            for event in result.events:
+                self.events.publish(event)
+        if self.ack:  # also after a failed step: the lockstep session must go on
+            self._put_ack(encode(TickAck(seq=state.seq, stamp_ns=state.stamp_ns, source=SOURCE)))
