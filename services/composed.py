@@ -12,7 +12,7 @@ from common.bus import Bus, LocalBus
 from common.codec import decode
 from common.config import StackConfig
 from common.keys import Keys
-from common.messages import ControllerStatus, Event, JointTorqueCommand, RobotState, SimTruth
+from common.messages import ControllerStatus, Event, JointTorqueCommand, RobotState, SimTruth, TrajectoryStatus
 from services.controller.node import ControllerNode
 from services.gateway.node import GatewayNode
 from services.scenario.node import ScenarioNode
@@ -22,7 +22,7 @@ class Recorder:
     """Keeps every message of the keys it watches, decoded, in arrival order (for tests and benchmarks)."""
 
     TYPES = {"robot/state": RobotState, "robot/command": JointTorqueCommand, "controller/status": ControllerStatus,
-             "sim/truth": SimTruth, "events": Event}
+             "sim/truth": SimTruth, "events": Event, "trajectory/status": TrajectoryStatus}
 
     def __init__(self, bus: Bus, keys: Keys, topics: tuple[str, ...] = ("robot/command", "events"),
                  raw: bool = False) -> None:
@@ -43,7 +43,8 @@ class Recorder:
 
 
 class ComposedStack:
-    """Gateway + controller (+ an optional script) on one ``LocalBus``."""
+    """Gateway + controller (+ the trajectory generator when it is a lockstep participant, + an optional script)
+    on one ``LocalBus``."""
 
     def __init__(self, config: StackConfig | None = None, script: dict[int, list[tuple[str, bytes]]] | None = None,
                  pin_model=None, record: tuple[str, ...] = ("robot/command", "events"), raw: bool = False) -> None:
@@ -52,6 +53,11 @@ class ComposedStack:
         self.bus = LocalBus()
         self.recorder = Recorder(self.bus, self.keys, record, raw=raw)
         self.controller = ControllerNode(self.bus, self.config, pin_model=pin_model)
+        self.trajectory = None
+        if "trajectory" in self.config.gateway.lockstep_participants:
+            from services.trajectory.node import TrajectoryNode
+
+            self.trajectory = TrajectoryNode(self.bus, self.config, pin_model=self.controller.core.law.model)
         self.scenario = ScenarioNode(self.bus, self.keys, script, ack=self.config.gateway.mode == "lockstep") \
             if script is not None else None
         self.gateway = GatewayNode(self.bus, self.config)

@@ -12,6 +12,7 @@ from common.messages import ControllerConfig, Perturbation, PoseReference, Robot
 from common.robot_model import load_pinocchio
 from services.controller.core import ImpedanceController, StepResult
 from services.gateway.sim_core import SimRobot
+from services.trajectory.core import TrajectoryGenerator
 
 _PIN_CACHE: dict = {}
 
@@ -33,8 +34,11 @@ class Loop:
             _PIN_CACHE[key] = load_pinocchio(self.config.tool)
         self.sim = SimRobot(self.config.gateway, self.config.tool)
         self.controller = ImpedanceController(_PIN_CACHE[key], self.config.controller)
+        self.trajectory = TrajectoryGenerator(_PIN_CACHE[key], self.config.trajectory)
         self.states: list[RobotState] = []
         self.results: list[StepResult] = []
+        self.statuses: list = []
+        self.references: list = []
 
     def submit(self, message: ControllerConfig | PoseReference | WrenchCommand | Perturbation) -> list[str]:
         message.seq = self.sim.seq
@@ -42,13 +46,30 @@ class Loop:
             return self.sim.submit_perturbation(message)
         return self.controller.submit(message)
 
+    def submit_trajectory(self, message) -> tuple[str, list[str], float | None]:
+        """Submit a goal, cancel or overlay to the trajectory core, from the controller's current reference."""
+        message.seq = self.sim.seq
+        if self.trajectory._q_measured is None:
+            self.trajectory.step(self.sim.state())
+        reference = self.controller.current("reference")
+        if reference is not None:
+            self.trajectory.set_reference(reference)
+        return self.trajectory.submit(message)
+
     def run(self, steps: int, keep: bool = True) -> None:
         for _ in range(steps):
             state = self.sim.state()
+            out = self.trajectory.step(state)
+            if out.reference is not None:
+                self.controller.submit(out.reference)
             result = self.controller.step(state)
             if keep:
                 self.states.append(state)
                 self.results.append(result)
+                if out.status is not None:
+                    self.statuses.append(out.status)
+                if out.reference is not None:
+                    self.references.append(out.reference)
             self.sim.step(np.asarray(result.command.tau_nm))
 
     @property

@@ -156,8 +156,15 @@ class ImpedanceController:
 
     def current(self, topic: str) -> ControllerConfig | PoseReference | WrenchCommand | None:
         """The value in force for an input topic: ``config``, ``reference`` or ``wrench``."""
-        return {"config": self.effective_config, "reference": lambda: self._reference,
+        return {"config": self.effective_config, "reference": self._latest_reference,
                 "wrench": lambda: self._wrench}[topic]()
+
+    def _latest_reference(self) -> PoseReference | None:
+        """The newest accepted reference, queued or in force (where a new trajectory must start)."""
+        for message in reversed(self._pending):
+            if isinstance(message, PoseReference):
+                return message
+        return self._reference
 
     def _apply(self, message: Input) -> None:
         match message:
@@ -207,7 +214,11 @@ class ImpedanceController:
 
         # Filters toward the targets, with the measured dt.
         ref = self._reference
-        self._ref_filter.step(_vec(ref.pose_base.position_m), _vec(ref.pose_base.quat_wxyz), p.reference_filter_s, dt)
+        if ref.twist_base is None:
+            self._ref_filter.step(_vec(ref.pose_base.position_m), _vec(ref.pose_base.quat_wxyz), p.reference_filter_s, dt)
+        else:
+            # A reference with a twist is a trajectory sample, smooth already: filtering it would only add lag.
+            self._ref_filter.reset(_vec(ref.pose_base.position_m), _vec(ref.pose_base.quat_wxyz))
         K = self._stiffness.step(_vec(p.stiffness_translational_n_m + p.stiffness_rotational_nm_rad), p.stiffness_filter_s, dt)
         Z = self._damping.step(_vec(p.damping_factor_translational + p.damping_factor_rotational), p.stiffness_filter_s, dt)
         Kn, Zn = self._stiffness_ns.step(

@@ -17,15 +17,27 @@ from typing import Any
 import msgspec
 
 from common.config import ConfigError
-from common.messages import ControllerConfig, Perturbation, PoseReference, WrenchCommand
+from common.messages import (
+    ControllerConfig,
+    Perturbation,
+    PoseReference,
+    TrajectoryCancel,
+    TrajectoryGoal,
+    TrajectoryOverlay,
+    WrenchCommand,
+)
 
 INPUT_TYPES: dict[str, type] = {
     "controller/config": ControllerConfig,
     "controller/reference": PoseReference,
     "controller/wrench": WrenchCommand,
     "sim/perturb": Perturbation,
+    "trajectory/goal": TrajectoryGoal,
+    "trajectory/cancel": TrajectoryCancel,
+    "trajectory/overlay": TrajectoryOverlay,
 }
-CONFIRMED = {"controller/config", "controller/reference", "controller/wrench"}
+CONFIRMED = {"controller/config", "controller/reference", "controller/wrench", "trajectory/goal", "trajectory/cancel",
+             "trajectory/overlay"}
 
 
 class ScriptStep(msgspec.Struct, forbid_unknown_fields=True):

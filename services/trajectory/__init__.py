@@ -1,0 +1,1 @@
+"""The trajectory generator: goals in, a stream of reference poses for the controller out."""
