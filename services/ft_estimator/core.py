@@ -182,17 +182,19 @@ class FtEstimator:
         q = np.asarray(state.q_rad, dtype=float)
         dq = np.asarray(state.dq_rad_s, dtype=float)
         model, data = self.model, self.data
-        # M (upper triangle), C, g and the joint Jacobians in one pass, then the TCP frame.
+        # M (upper triangle), g and the joint Jacobians in one pass, then the TCP frame.
         pin.computeAllTerms(model, data, q, dq)
         pin.updateFramePlacement(model, data, self.frame_id)
         # LOCAL_WORLD_ALIGNED: the TCP's twist with base axes, so J^T F takes F about the TCP in base axes.
         J = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
-        R_base_tool = data.oMf[self.frame_id].rotation
+        R_base_tool = data.oMf[self.frame_id].rotation.copy()
 
         tau_observer = None
         if self._observer_runs:
             M = np.triu(data.M) + np.triu(data.M, 1).T
-            beta = data.g - data.C.T @ dq
+            # computeAllTerms leaves data.C alone: the Coriolis matrix (with Mdot = C + C^T) is its own pass.
+            C = pin.computeCoriolisMatrix(model, data, q, dq)
+            beta = data.g - C.T @ dq
             tau_observer = self.observer.update(M @ dq, beta, np.asarray(state.tau_measured_nm, dtype=float),
                                                 dt, p.observer_gain_1_s).copy()
             self._observed_s += dt
