@@ -211,7 +211,7 @@ class TrajectoryGenerator:
         self._count += 1
         goal_id = goal.goal_id or f"goal-{self._count}"
         return Goal(goal_id, position, quat, limits, goal.profile, goal.sync, tol_p, tol_r, settle, warnings, goal.seq), \
-            plan.duration_s
+            float(plan.duration_s)
 
     def _validate_overlay(self, overlay: TrajectoryOverlay) -> tuple[str, list[str]]:
         warnings: list[str] = []

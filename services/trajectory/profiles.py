@@ -146,8 +146,8 @@ class JerkLimited:
         inp.current_position, inp.current_velocity, inp.current_acceleration = list(x0), list(v0), list(a0)
         inp.target_position, inp.target_velocity, inp.target_acceleration = list(target), [0.0] * n, [0.0] * n
         # A start state beyond a (lowered) limit is brought back inside, not refused.
-        inp.max_velocity = [float(max(v, abs(s) * 1.0001)) for v, s in zip(v_max, v0, strict=True)]
-        inp.max_acceleration = [float(max(a, abs(s) * 1.0001)) for a, s in zip(a_max, a0, strict=True)]
+        inp.max_velocity = [float(max(v, abs(s))) for v, s in zip(v_max, v0, strict=True)]
+        inp.max_acceleration = [float(max(a, abs(s))) for a, s in zip(a_max, a0, strict=True)]
         inp.max_jerk = [float(j) for j in j_max]
         inp.synchronization = ruckig.Synchronization.Time if synchronise else ruckig.Synchronization.No
         if stop:
