@@ -30,6 +30,8 @@ def parse_args(service: str, argv: list[str] | None, extra: Callable[[argparse.A
     parser.add_argument("--ns", help="key namespace, overrides ns")
     parser.add_argument("--robot", help="robot name, overrides robot")
     parser.add_argument("--mode", choices=["lockstep", "realtime"], help="overrides [gateway] mode")
+    parser.add_argument("--lockstep-participants", metavar="NAMES",
+                        help="comma-separated services the lockstep clock waits for, overrides [gateway] lockstep_participants")
     parser.add_argument("--log-level", default=os.environ.get("IMP_LOG_LEVEL", "WARNING"))
     if extra:
         extra(parser)
@@ -47,8 +49,13 @@ def session_config(args: argparse.Namespace) -> StackConfig:
         changes["robot"] = args.robot
     if args.endpoint:
         changes["bus"] = msgspec.structs.replace(config.bus, endpoint=args.endpoint)
+    gateway = {}
     if args.mode:
-        changes["gateway"] = msgspec.structs.replace(config.gateway, mode=args.mode)
+        gateway["mode"] = args.mode
+    if getattr(args, "lockstep_participants", None) is not None:
+        gateway["lockstep_participants"] = [n.strip() for n in args.lockstep_participants.split(",") if n.strip()]
+    if gateway:
+        changes["gateway"] = msgspec.structs.replace(config.gateway, **gateway)
     if changes:
         # Round trip through validation so overrides obey the same rules as the file.
         config = msgspec.convert(msgspec.to_builtins(msgspec.structs.replace(config, **changes)), StackConfig)

@@ -331,7 +331,7 @@ def test_sim_end_to_end():
         first = impctl("--endpoint", endpoint, "--json", "status")
         assert first.returncode == 0, first.stderr
         status = json.loads(first.stdout)
-        assert {"gateway", "controller"} <= set(status["alive"]) and status["missing"] == []
+        assert {"gateway", "controller", "trajectory"} <= set(status["alive"]) and status["missing"] == []
         assert status["state"]["mode"] == "lockstep" and status["state"]["rate_hz"] > 0
         assert status["controller"]["tick_compute_us"] > 0
         assert status["config"]["stiffness_translational_n_m"] == [500.0] * 3
@@ -350,12 +350,23 @@ def test_sim_end_to_end():
         assert rejected.returncode == 1
         assert "minimum" in rejected.stderr and rejected.stderr.count("\n") == 1 and "Traceback" not in rejected.stderr
 
-        goto = impctl("--endpoint", endpoint, "--json", "goto", "0", "0.05", "0", "--relative")
+        # Through the trajectory service, waiting for the end: the final status says done, within tolerance.
+        goto = impctl("--endpoint", endpoint, "--json", "goto", "0", "0.05", "0", "--relative", "--wait", "--id", "y5")
+        assert goto.returncode == 0, goto.stderr
+        final = json.loads(goto.stdout)
+        assert final["goal_id"] == "y5" and final["state"] == "done" and final["error_position_m"] < 0.01
+        assert final["reference_base"]["position_m"][1] == pytest.approx(status["state"]["tcp"]["position_m"][1] + 0.05,
+                                                                         abs=2e-3)
+        unreachable = impctl("goto", "2.0", "0", "0.4", env=env)
+        assert unreachable.returncode == 1 and "workspace sphere" in unreachable.stderr
+        assert unreachable.stderr.count("\n") == 1
+
+        goto = impctl("--endpoint", endpoint, "--json", "goto", "0", "-0.05", "0", "--relative", "--direct")
         assert goto.returncode == 0, goto.stderr
         reply = json.loads(goto.stdout)
         assert reply["accepted"] is True
         target = reply["sent"]["pose_base"]["position_m"]
-        assert target[1] == pytest.approx(status["state"]["tcp"]["position_m"][1] + 0.05, abs=5e-3)
+        assert target[1] == pytest.approx(status["state"]["tcp"]["position_m"][1], abs=5e-3)
 
         pushed = impctl("--json", "perturb", "500", "0", "0", "--duration", "0.05", env=env)
         assert pushed.returncode == 0, pushed.stderr
@@ -423,7 +434,7 @@ def test_commands_without_services_and_a_service_that_does_not_come_up(tmp_path)
     assert stopped["event"] == "stopped" and stopped["exit_code"] == 1
     pids = [child["pid"] for child in stopped["children"].values()]
     try:
-        assert sorted(stopped["children"]) == ["controller", "gateway", "router"]
+        assert sorted(stopped["children"]) == ["controller", "gateway", "router", "trajectory"]
         assert not [pid for pid in pids if _alive(pid)]
     finally:
         _kill_leftovers(pids)

@@ -22,7 +22,7 @@ import msgspec
 from common.bus import BusError
 from common.config import ConfigError
 from common.messages import Event
-from services.impctl import build, render
+from services.impctl import build, cmd_trajectory, render
 from services.impctl.errors import CliError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -125,18 +125,21 @@ def build_parser() -> argparse.ArgumentParser:
                 "(VALUE as JSON, e.g. reference_filter_s=0.2 or stiffness_translational_n_m=[800,800,400]).")
     p.add_argument("assignments", nargs="*", metavar="FIELD=VALUE")
 
-    p = command("goto", cmd_goto, "send a direct reference pose to the controller",
-                "Send a PoseReference straight to the controller, which filters it with reference_filter_s. "
-                "This is the direct reference: smooth trajectories will come from the trajectory service. "
-                "Without --quat/--rpy the current TCP orientation is kept.")
+    p = command("goto", cmd_goto, "move the TCP to a pose along a trajectory (or directly with --direct)",
+                "Send a goal to the trajectory service, which plans a straight line and a slerp within the limits "
+                "from the current reference and its velocity, checks the goal is reachable, and streams the "
+                "reference to the controller. --direct sends a step reference to the controller instead (filtered "
+                "with reference_filter_s), cancelling a running trajectory first. Without --quat/--rpy the current "
+                "TCP orientation is kept.")
     for axis in ("x", "y", "z"):
         p.add_argument(axis, type=_finite, metavar=axis.upper(), help=f"{axis} of the position or the offset [m]")
     rot = p.add_mutually_exclusive_group()
     rot.add_argument("--quat", nargs=4, type=_finite, metavar=("W", "X", "Y", "Z"), help="orientation quaternion")
     rot.add_argument("--rpy", nargs=3, type=_finite, metavar=("R", "P", "Y"), help="fixed-axis roll pitch yaw [rad]")
-    p.add_argument("--relative", action="store_true", help="offset from the current TCP pose (read from robot/state)")
+    p.add_argument("--relative", action="store_true", help="offset from the current reference pose")
     p.add_argument("--frame", choices=["base", "tool"], default="base",
                    help="frame of a relative offset (default: base; tool implies --relative)")
+    cmd_trajectory.add_goal_options(p)
 
     p = command("wrench", cmd_wrench, "command a wrench at the TCP (what the robot applies to its environment)")
     p.add_argument("values", nargs="*", type=_finite, metavar="F", help="FX FY FZ [N] [TX TY TZ [N m]]")
@@ -260,11 +263,15 @@ def cmd_config(args: argparse.Namespace) -> int:
 
 
 def cmd_goto(args: argparse.Namespace) -> int:
+    if not args.direct:
+        with _client(args) as client:
+            return cmd_trajectory.goto(args, client)
     needs_current = args.relative or args.frame == "tool" or (args.quat is None and args.rpy is None)
     with _client(args) as client:
         current = client.latest_state().pose_tool_base if needs_current else None
         pose = build.target_pose([args.x, args.y, args.z], quat=args.quat, rpy=args.rpy, relative=args.relative, frame=args.frame,
                                  current=current)
+        cmd_trajectory.cancel_running(client)
         result = client.submit(client.keys.reference, build.pose_reference(pose))
     sent = {"pose_base": msgspec.to_builtins(pose)}
     what = f"reference position {render.vec(pose.position_m)} m, quat {render.vec(pose.quat_wxyz)}"

@@ -197,7 +197,7 @@ class Client:
             "endpoint": self.endpoint,
             "prefix": self.keys.prefix,
             "alive": alive,
-            "missing": [s for s in ("gateway", "controller") if s not in alive],
+            "missing": [s for s in ("gateway", "controller", "trajectory") if s not in alive],
             "state": summarize_state(*state.snapshot()),
             "controller": summarize_status(*ctrl.snapshot()),
             "config": None if config is None else _without_header(msgspec.to_builtins(config)),

@@ -1,7 +1,7 @@
-"""``impctl sim``: the router, the sim gateway and the controller as separate local processes.
+"""``impctl sim``: the router, the sim gateway, the controller and the trajectory generator as local processes.
 
-Start order: router (ready when its TCP port accepts), then gateway and controller (ready when their
-liveliness tokens are seen). While running: one status line a second. On Ctrl-C, SIGTERM or after
+Start order: router (ready when its TCP port accepts), then gateway, controller and trajectory (ready when
+their liveliness tokens are seen); in lockstep the trajectory generator is a clock participant. While running: one status line a second. On Ctrl-C, SIGTERM or after
 ``duration_s``: children are stopped in reverse order, each with SIGINT, then SIGTERM, then SIGKILL
 after a grace period. Children run in their own session (a terminal's Ctrl-C reaches only the
 launcher, which orders the shutdown) and, on Linux, get SIGTERM if the launcher dies.
@@ -224,8 +224,10 @@ class Launcher:
             env.setdefault(var, "1")
         return env
 
-    def _service_args(self) -> list[str]:
+    def _service_args(self, participants: list[str] | None = None) -> list[str]:
         args = ["--endpoint", self.o.endpoint]
+        if participants is not None:
+            args += ["--lockstep-participants", ",".join(participants)]
         if self.o.config:
             args += ["--config", str(Path(self.o.config).resolve())]
         if self.o.mode:
@@ -286,14 +288,16 @@ class Launcher:
 
         router = self._spawn("router", ["services.router", "--listen", self.o.endpoint])
         self._wait_router(router)
-        service_args = self._service_args()
+        configured = load_config(self.o.config).gateway.lockstep_participants
+        service_args = self._service_args(sorted({*configured, "trajectory"}))
         gateway = self._spawn("gateway", ["services.gateway", *service_args])
         controller = self._spawn("controller", ["services.controller", *service_args])
+        trajectory = self._spawn("trajectory", ["services.trajectory", *service_args])
         # Reader threads only after the last fork: preexec_fn runs in the child before exec.
         for child in self.children:
             child.start_readers(self.echo)
         self.bus = ZenohBus(BusConfig(endpoint=self.o.endpoint), mode="client")
-        self._wait_alive(keys, [gateway, controller])
+        self._wait_alive(keys, [gateway, controller, trajectory])
 
     def shutdown(self) -> dict[str, Any]:
         """Close the launcher's session, then stop the children in reverse order."""

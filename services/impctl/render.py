@@ -96,3 +96,20 @@ def sim_line(state: dict[str, Any] | None) -> str:
     cycles = f"  fresh/late/missed {c['fresh']}/{c['late']}/{c['missed']}" if state["mode"] == "realtime" else ""
     return (f"seq {state['seq']}  {rate}  tcp {vec(state['tcp']['position_m'], '{:.3f}')} m  "
             f"holding {'YES' if state['holding'] else 'no'}{cycles}")
+
+
+def progress_line(status) -> str:
+    """One line for a running goal: a bar of the time progress, path progress, remaining error."""
+    width = 30
+    filled = int(round(status.progress_time * width))
+    bar = "#" * filled + "-" * (width - filled)
+    return (f"{status.goal_id} [{bar}] {status.progress_time * 100:5.1f}% time, {status.progress_path * 100:5.1f}% path, "
+            f"{status.time_elapsed_s:6.2f}/{status.time_total_s:.2f} s, error {status.error_position_m * 1e3:7.2f} mm "
+            f"{status.error_rotation_rad:.4f} rad, {status.state:<9}")
+
+
+def progress_summary(status) -> str:
+    """The end of a goal in one line."""
+    text = (f"goal {status.goal_id or status.overlay_id} after {status.time_elapsed_s:.2f} s (planned "
+            f"{status.time_total_s:.2f} s), error {status.error_position_m * 1e3:.2f} mm, {status.error_rotation_rad:.4f} rad")
+    return text + (f": {status.reason}" if status.reason else "")
