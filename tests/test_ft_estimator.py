@@ -558,3 +558,72 @@ def test_node_publishes_every_step_acks_and_survives_bad_input():
     assert node.steps == len(states) == 102
     zeroed = [w for w in wrenches if w.bias_seq]
     assert zeroed and zeroed[0].bias_seq == 51 + 10  # from step 51 over 0.01 s: 11 samples, the last at step 61
+
+
+def test_gravity_compensated_by_the_controller_instead_of_the_robot():
+    loop = FtLoop(make_config(gateway=dict(scene="empty", gravity_compensation=False),
+                              controller=dict(gravity_compensation=True)))
+    loop.run(200)
+    assert not loop.log[-1][0].gravity_compensated
+    assert np.linalg.norm(loop.log[-1][1].wrench_tool_base) < 0.05  # no gravity mistaken for contact
+    loop.submit(Perturbation(wrench=[0, 0, 10.0, 0, 0, 0]))
+    loop.run(1000)
+    _, w, truth = loop.log[-1]
+    assert np.all(np.abs(np.array(w.wrench_tool_base) - truth.wrench_applied_tool_base) <= [0.3] * 3 + [0.05] * 3)
+
+
+def test_the_same_states_give_the_same_estimates():
+    loop = FtLoop(make_config(gateway=dict(scene="empty")))
+    loop.run(50)
+    loop.submit(Perturbation(wrench=[3.0, -4.0, 5.0, 0.1, 0.0, -0.2], duration_s=0.1))
+    loop.submit(FtZero(window_s=0.02))
+    loop.run(250)
+    again = FtEstimator(PIN, loop.config.ft)
+    again.submit(FtZero(seq=50, window_s=0.02))
+    assert [encode(again.step(s).wrench) for s, _, _ in loop.log] == [encode(w) for _, w, _ in loop.log]
+
+
+def test_node_reports_a_failing_step_and_goes_on():
+    from common.bus import LocalBus
+    from services.ft_estimator.node import FtEstimatorNode
+
+    config = make_config(gateway=dict(lockstep_participants=["ft_estimator"]))
+    bus = LocalBus()
+    node = FtEstimatorNode(bus, config, pin_model=PIN)
+    keys = Keys()
+    events, acks, wrenches = [], [], []
+    bus.subscribe(keys.events, lambda k, p: events.append(decode(p, Event)))
+    bus.subscribe(keys.clock_ack, lambda k, p: acks.append(json.loads(p)["seq"]))
+    bus.subscribe(keys.ft_wrench, lambda k, p: wrenches.append(decode(p, FtWrench).seq))
+    real_step = node.core.step
+
+    def failing(state):
+        raise np.linalg.LinAlgError("SVD did not converge")
+
+    node.core.step = failing
+    bus.put(keys.state, encode(_state(0)))
+    node.core.step = real_step
+    bus.put(keys.state, encode(_state(1)))
+    assert [e.code for e in events] == ["ft_step_failed"] and "SVD did not converge" in events[0].message
+    assert acks == [0, 1] and wrenches == [1]  # acked anyway: a lockstep session never stalls on it
+
+
+def test_impctl_ft_arguments_and_rendering(capsys):
+    from services.impctl import cli
+    from services.impctl.cmd_ft import wrench_line, wrench_table
+
+    args = cli.build_parser().parse_args(["ft", "--zero", "--window", "0.2", "--json"])
+    assert args.zero and args.window == 0.2 and args.json and not args.follow
+    assert cli.main(["ft", "--window", "0.1", "--endpoint", "tcp/127.0.0.1:1"]) == 2
+    assert "--window goes with --zero" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["ft", "--zero", "--window", "nan"])
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["ft", "--zero", "--follow"])
+    w = FtWrench(seq=7, wrench_tool_base=[0, 0, 5.0, 0, 0, 0], wrench_tool_tool=[0, 0, -5.0, 0, 0, 0],
+                 wrench_raw_tool_base=[0, 0, 6.0, 0, 0, 0], bias_tool_base=[0, 0, 1.0, 0, 0, 0], bias_seq=3,
+                 tau_external_nm=[0.0] * 7, condition_number=45.0, sigma_min=0.04, reliable=False)
+    table = wrench_table(w)
+    assert "UNRELIABLE" in table and "bias from step 3" in table and "environment applies to the tool" in table
+    assert [line.split()[-4] for line in table.splitlines()[2:6]] == ["5.000", "-5.000", "6.000", "1.000"]
+    assert wrench_line(w).startswith("seq        7  base f [0.000 0.000 5.000] N") and "UNRELIABLE" in wrench_line(w)

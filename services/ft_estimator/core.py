@@ -243,7 +243,7 @@ class FtEstimator:
             wrench_raw_tool_base=raw.tolist(),
             bias_tool_base=self.bias_tool_base.tolist(),
             bias_seq=self.bias_seq,
-            zeroing=self._zero is not None or any(not r.clear for r in self._pending),
+            zeroing=self._zero is not None,
             tau_external_nm=tau_ext.tolist(),
             torque_source=p.torque_source,
             tau_external_observer_nm=tau_observer.tolist() if p.torque_source == "robot" and tau_observer is not None
