@@ -1,10 +1,11 @@
 """``impctl sim``: the router, the sim gateway, the controller and the trajectory generator as local processes.
 
-Start order: router (ready when its TCP port accepts), then gateway, controller and trajectory (ready when
-their liveliness tokens are seen); in lockstep the trajectory generator is a clock participant. While running: one status line a second. On Ctrl-C, SIGTERM or after
-``duration_s``: children are stopped in reverse order, each with SIGINT, then SIGTERM, then SIGKILL
-after a grace period. Children run in their own session (a terminal's Ctrl-C reaches only the
-launcher, which orders the shutdown) and, on Linux, get SIGTERM if the launcher dies.
+Start order: router (ready when its TCP port accepts), then gateway, controller and trajectory (ready
+when their liveliness tokens are seen); in lockstep the trajectory generator is a clock participant.
+While running: one status line a second. On Ctrl-C, SIGTERM or after ``duration_s``: children are
+stopped in reverse order, each with SIGINT, then SIGTERM, then SIGKILL after a grace period. Children
+run in their own session (a terminal's Ctrl-C reaches only the launcher, which orders the shutdown)
+and, on Linux, get SIGTERM if the launcher dies.
 
 ``run_sim(SimOptions(...))`` is the whole command as a function, for tests and scripts.
 """

@@ -163,13 +163,17 @@ class CartesianPlan:
         lim = self.limits
 
         def budgets(v: np.ndarray, a: np.ndarray, v_max: float, a_max: float, j_max: float):
-            moving = np.linalg.norm(v[1:]) > 1e-12 or np.linalg.norm(a[1:]) > 1e-12
-            cross_v = np.maximum(np.abs(v[1:]), 0.1 * v_max)
-            path_v = math.sqrt(max(v_max ** 2 - float(cross_v @ cross_v), (0.2 * v_max) ** 2)) if moving else v_max
-            share = (_PATH_SHARE, _CROSS_SHARE / math.sqrt(2)) if moving else (1.0, 0.1)
+            # Cross axes that start moving share the cross budget in quadrature; one at rest stays at rest.
+            moving_axes = (np.abs(v[1:]) > 1e-12) | (np.abs(a[1:]) > 1e-12)
+            k = int(moving_axes.sum())
+            cross_share = np.where(moving_axes, _CROSS_SHARE / math.sqrt(max(k, 1)), 0.05)
+            path_share = _PATH_SHARE if k else 1.0
+            cross_v = np.where(moving_axes, np.maximum(np.abs(v[1:]), 0.1 * v_max), 0.05 * v_max)
+            moving_v = float(cross_v[moving_axes] @ cross_v[moving_axes]) if k else 0.0
+            path_v = math.sqrt(max(v_max ** 2 - moving_v, (0.2 * v_max) ** 2))
             vel = np.r_[max(path_v, abs(v[0])), cross_v]
-            acc = np.r_[share[0] * a_max, share[1] * a_max, share[1] * a_max]
-            jerk = np.r_[share[0] * j_max, share[1] * j_max, share[1] * j_max]
+            acc = np.r_[path_share * a_max, cross_share * a_max]
+            jerk = np.r_[path_share * j_max, cross_share * j_max]
             return vel, acc, jerk
 
         vel_t, acc_t, jerk_t = budgets(vt, at, lim.v_max_m_s, lim.a_max_m_s2, lim.j_max_m_s3)
