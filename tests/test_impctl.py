@@ -357,6 +357,12 @@ def test_sim_end_to_end():
         assert final["goal_id"] == "y5" and final["state"] == "done" and final["error_position_m"] < 0.01
         assert final["reference_base"]["position_m"][1] == pytest.approx(status["state"]["tcp"]["position_m"][1] + 0.05,
                                                                          abs=2e-3)
+        spiral = impctl("--json", "spiral", "--radius", "0.005", "--spacing", "0.002", "--id", "s1", env=env)
+        assert spiral.returncode == 0 and json.loads(spiral.stdout)["id"] == "s1", spiral.stderr
+        cancel = impctl("--json", "cancel", "--overlays-only", env=env)
+        assert cancel.returncode == 0 and json.loads(cancel.stdout)["accepted"] is True, cancel.stderr
+        bad = impctl("spiral", "--radius", "0.5", "--spacing", "0.002", env=env)
+        assert bad.returncode == 1 and "radius_m = 0.5 m exceeds its maximum 0.2 m" in bad.stderr, bad.stderr
         unreachable = impctl("goto", "2.0", "0", "0.4", env=env)
         assert unreachable.returncode == 1 and "workspace sphere" in unreachable.stderr
         assert unreachable.stderr.count("\n") == 1
@@ -438,3 +444,14 @@ def test_commands_without_services_and_a_service_that_does_not_come_up(tmp_path)
         assert not [pid for pid in pids if _alive(pid)]
     finally:
         _kill_leftovers(pids)
+
+
+def test_progress_line_and_summary():
+    from common.messages import TrajectoryStatus
+
+    status = TrajectoryStatus(goal_id="g1", state="moving", time_elapsed_s=0.5, time_total_s=2.0, progress_time=0.25,
+                              progress_path=0.1, error_position_m=0.0123, error_rotation_rad=0.01)
+    line = render.progress_line(status)
+    assert line.startswith("g1 [" + "#" * 8 + "-" * 22 + "]") and " 25.0% time" in line and "12.30 mm" in line
+    done = TrajectoryStatus(goal_id="g1", state="timeout", time_elapsed_s=7.0, time_total_s=2.0, reason="3 mm off")
+    assert render.progress_summary(done) == "goal g1 after 7.00 s (planned 2.00 s), error 0.00 mm, 0.0000 rad: 3 mm off"
