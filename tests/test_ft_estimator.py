@@ -499,6 +499,9 @@ def test_ft_params_bounds_and_registry():
     keys = Keys("lab", "iiwa")
     assert keys.ft_wrench == "lab/iiwa/ft/wrench" and keys.ft_zero == "lab/iiwa/ft/zero"
     assert type_of("ft/wrench") is FtWrench and type_of("ft/zero") is FtZero
+    import services.ft_estimator as package
+
+    assert all(hasattr(package, name) for name in package.__all__)
 
 
 def test_block_scene_leaves_the_other_scenes_alone():
