@@ -109,8 +109,13 @@ def quat_multiply(a: ArrayLike, b: ArrayLike) -> FloatArray:
     aw, av = a[0], a[1:]
     bw, bv = b[0], b[1:]
     w = aw * bw - av @ bv
-    v = aw * bv + bw * av + np.cross(av, bv)
+    v = aw * bv + bw * av + cross3(av, bv)
     return np.concatenate(([w], v))
+
+
+def cross3(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``a x b`` for 3-vectors, written out: ``np.cross`` costs about 40 us a call in its axis handling."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def quat_conjugate(q: ArrayLike) -> FloatArray:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.geometry import quat_exp, quat_log, quat_multiply, quat_normalize, skew
+from common.geometry import cross3, quat_exp, quat_log, quat_multiply, quat_normalize, skew
 from services.trajectory.profiles import JerkLimited, Still, Trapezoid
 
 _EPS_M = 1e-9
@@ -205,7 +205,7 @@ class CartesianPlan:
         omega_path = rot_cross @ n * vr[0]
         omega_cross = _left_jacobian(rho) @ (vr[1:] @ R[1:])
         omega = omega_cross + omega_path
-        alpha = ar[1:] @ R[1:] + rot_cross @ n * ar[0] + np.cross(omega_cross, omega_path)
+        alpha = ar[1:] @ R[1:] + rot_cross @ n * ar[0] + cross3(omega_cross, omega_path)
         return Sample(position, quat, np.r_[vt @ T, omega], np.r_[at @ T, alpha], float(xt[0]), float(xr[0]))
 
 
