@@ -28,7 +28,7 @@ from services.impctl.errors import CliError
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: Modules that add their own commands: each has ``register(command)``, where ``command(name, func, help,
 #: description=None)`` returns the sub-parser to add arguments to (see ``build_parser``).
-COMMAND_MODULES: tuple[str, ...] = ("services.impctl.cmd_trajectory", "services.impctl.cmd_ft")
+COMMAND_MODULES: tuple[str, ...] = ("services.impctl.cmd_trajectory", "services.impctl.cmd_ft", "services.impctl.cmd_record")
 BODIES = ("tcp", "tool", *(f"link{i}" for i in range(1, 8)))
 
 

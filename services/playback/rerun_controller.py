@@ -1,0 +1,62 @@
+"""Re-run adapter of the controller: its core fed as ``ControllerNode`` feeds it, without a bus.
+
+Inputs: ``robot/state`` and ``controller/{config,reference,wrench}`` (puts and confirming gets alike).
+Outputs, in the node's order: ``robot/command``, ``controller/status``, then the core's events; a rejected
+or saturated input gives the node's ``rejected`` / ``saturated`` event. A repeated state gets the previous
+command again, as the node does. ``tick_compute_us`` (wall time of the law) stays 0: it is the one field
+that is not deterministic, and ``impctl diff`` ignores it by default.
+"""
+
+from __future__ import annotations
+
+from common.codec import InvalidMessage, decode, encode
+from common.config import StackConfig
+from common.keys import Keys
+from common.messages import ControllerConfig, Event, PoseReference, RobotState, WrenchCommand
+from common.robot_model import load_pinocchio
+from services.controller.core import SOURCE, ImpedanceController, Rejected
+
+_INPUTS = {"controller/config": ControllerConfig, "controller/reference": PoseReference, "controller/wrench": WrenchCommand}
+
+
+class Adapter:
+    service = "controller"
+    input_keys = frozenset({"robot/state", *_INPUTS})
+    required_keys = frozenset({"robot/state"})
+
+    def __init__(self, config: StackConfig, pin_model=None) -> None:
+        self.keys = Keys(config.ns, config.robot)
+        self.core = ImpedanceController(pin_model or load_pinocchio(config.tool), config.controller)
+        self._last_seq = -1
+        self._last_command: bytes | None = None
+
+    def is_output(self, canonical_key: str, source: str) -> bool:
+        return canonical_key in ("robot/command", "controller/status") or (canonical_key == "events" and source == SOURCE)
+
+    def _event(self, level: str, code: str, message: str, key: str, seq: int = 0) -> tuple[str, bytes]:
+        return "events", encode(Event(level=level, code=code, key=key, message=message, seq=seq, source=SOURCE))
+
+    def feed(self, canonical_key: str, payload: bytes) -> list[tuple[str, bytes]]:
+        if canonical_key == "robot/state":
+            return self._on_state(payload)
+        key = f"{self.keys.prefix}/{canonical_key}"
+        try:
+            message = decode(payload, _INPUTS[canonical_key])
+            warnings = self.core.submit(message)
+        except (InvalidMessage, Rejected) as exc:
+            return [self._event("error", "rejected", f"{exc}; nothing was applied", key)]
+        return [self._event("warning", "saturated", w, key, message.seq) for w in warnings]
+
+    def _on_state(self, payload: bytes) -> list[tuple[str, bytes]]:
+        try:
+            state = decode(payload, RobotState)
+        except InvalidMessage as exc:
+            return [self._event("error", "rejected", str(exc), self.keys.state)]
+        if state.seq <= self._last_seq and self._last_command is not None:
+            return [("robot/command", self._last_command)] if state.seq == self._last_seq else []
+        result = self.core.step(state)
+        self._last_seq = state.seq
+        self._last_command = encode(result.command)
+        out = [("robot/command", self._last_command), ("controller/status", encode(result.status))]
+        out += [("events", encode(event)) for event in result.events]
+        return out
