@@ -40,8 +40,12 @@ class Adapter(Protocol):
     def is_output(self, canonical_key: str, source: str) -> bool:
         """True for a recorded message this service published (left out of the new file)."""
 
-    def feed(self, canonical_key: str, payload: bytes) -> list[tuple[str, bytes]]:
-        """The node's reaction to one input: ``(canonical relative key, payload)`` in publication order."""
+    required_keys: frozenset[str]
+    """Keys without which a re-run means nothing (``robot/state``)."""
+
+    def feed(self, canonical_key: str, payload: bytes, via: str) -> list[tuple[str, bytes]]:
+        """The node's reaction to one input (``via`` = ``put`` or ``query``): ``(canonical relative key,
+        payload)`` in publication order."""
 
 
 def load_adapter(service: str, config: StackConfig) -> Adapter:
@@ -209,7 +213,7 @@ def _write(recording: Recording, adapter: Adapter, stream, out: Path, overrides:
         if channel.derived or canonical not in adapter.input_keys:
             continue
         inputs += 1
-        for out_key, payload in adapter.feed(canonical, message.data):
+        for out_key, payload in adapter.feed(canonical, message.data, channel.via):
             header = read_header(payload)
             add(output_channel(out_key), message.log_time, header.stamp_ns if header else 0, payload)
             new_outputs += 1

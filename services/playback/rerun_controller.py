@@ -36,7 +36,8 @@ class Adapter:
     def _event(self, level: str, code: str, message: str, key: str, seq: int = 0) -> tuple[str, bytes]:
         return "events", encode(Event(level=level, code=code, key=key, message=message, seq=seq, source=SOURCE))
 
-    def feed(self, canonical_key: str, payload: bytes) -> list[tuple[str, bytes]]:
+    def feed(self, canonical_key: str, payload: bytes, via: str = "put") -> list[tuple[str, bytes]]:
+        del via  # puts and confirming gets act alike here
         if canonical_key == "robot/state":
             return self._on_state(payload)
         key = f"{self.keys.prefix}/{canonical_key}"

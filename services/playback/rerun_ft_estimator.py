@@ -1,0 +1,63 @@
+"""Re-run adapter of the force/torque estimator: its core fed as ``FtEstimatorNode`` feeds it, without a bus.
+
+Inputs: ``robot/state`` and ``ft/zero`` (puts and confirming gets alike). Outputs, in the node's order:
+``ft/wrench`` then the core's events for each state, and the estimator's ``clock/ack`` when the session
+had it as a lockstep participant; a rejected or warned bias reset gives the node's event. A step that
+raises gives the node's ``ft_step_failed`` event and a reset core, as live.
+"""
+
+from __future__ import annotations
+
+from common.codec import InvalidMessage, decode, encode
+from common.config import StackConfig
+from common.keys import Keys
+from common.messages import Event, FtZero, RobotState, TickAck
+from common.robot_model import load_pinocchio
+from services.ft_estimator.core import SOURCE, FtEstimator, Rejected
+
+
+class Adapter:
+    service = "ft_estimator"
+    input_keys = frozenset({"robot/state", "ft/zero"})
+    required_keys = frozenset({"robot/state"})
+
+    def __init__(self, config: StackConfig, pin_model=None) -> None:
+        self.keys = Keys(config.ns, config.robot)
+        self.core = FtEstimator(pin_model or load_pinocchio(config.tool), config.ft)
+        self.ack = config.gateway.mode == "lockstep" and SOURCE in config.gateway.lockstep_participants
+
+    def is_output(self, canonical_key: str, source: str) -> bool:
+        return canonical_key == "ft/wrench" or (canonical_key in ("events", "clock/ack") and source == SOURCE)
+
+    def _event(self, level: str, code: str, message: str, key: str, seq: int = 0, stamp_ns: int = 0) -> tuple[str, bytes]:
+        return "events", encode(Event(level=level, code=code, key=key, message=message, seq=seq, stamp_ns=stamp_ns,
+                                      source=SOURCE))
+
+    def feed(self, canonical_key: str, payload: bytes, via: str = "put") -> list[tuple[str, bytes]]:
+        del via  # puts and confirming gets act alike here
+        if canonical_key == "ft/zero":
+            key = self.keys.ft_zero
+            try:
+                request = decode(payload, FtZero) if payload else FtZero()
+                warnings = self.core.submit(request)
+            except (InvalidMessage, Rejected) as exc:
+                return [self._event("error", "rejected", f"{exc}; nothing was applied", key)]
+            return [self._event("warning", "saturated" if "saturated" in w else "ft_warning", w, key, request.seq)
+                    for w in warnings]
+        try:
+            state = decode(payload, RobotState)
+        except InvalidMessage as exc:
+            return [self._event("error", "rejected", str(exc), self.keys.state)]
+        out: list[tuple[str, bytes]] = []
+        try:
+            result = self.core.step(state)
+        except Exception as exc:  # noqa: BLE001 - as the node: a failing step restarts the estimator
+            out.append(self._event("error", "ft_step_failed", f"{type(exc).__name__}: {exc}; estimator restarted",
+                                   self.keys.state, state.seq, state.stamp_ns))
+            self.core.reset()
+        else:
+            out.append(("ft/wrench", encode(result.wrench)))
+            out += [("events", encode(event)) for event in result.events]
+        if self.ack:
+            out.append(("clock/ack", encode(TickAck(seq=state.seq, stamp_ns=state.stamp_ns, source=SOURCE))))
+        return out
