@@ -345,34 +345,41 @@ def cmd_replay(args: argparse.Namespace) -> int:
         recording = open_recording(args.file)
     except RecordingError as exc:
         raise CliError(str(exc)) from None
-    with recording, Client(args.endpoint, args.ns or "lab", args.robot or "iiwa", args.timeout) as client:
+    with recording:
         try:
-            replayer = Replayer(recording, client.bus, options)
+            replayer = Replayer(recording, None, options)  # a bad selection fails before connecting
         except RecordingError as exc:
             raise CliError(str(exc)) from None
-        if not args.force:
-            _refuse_live_targets(client, replayer)
-        control_key = _control_key(recording.prefix or client.keys.prefix, options)
-        client.bus.queryable(control_key, lambda key, payload: _on_control(replayer, payload))
-        show = sys.stderr.isatty() if args.progress is None else args.progress
+        with Client(args.endpoint, args.ns or "lab", args.robot or "iiwa", args.timeout) as client:
+            return _replay(args, recording, replayer, client)
 
-        def progress(r) -> None:
-            print(_progress_line(r), end="", file=sys.stderr, flush=True)
 
-        # Ctrl-C and SIGTERM end the replay where it is; the summary is still printed.
-        previous = {sig: signal.signal(sig, lambda *_: replayer.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            with _Keyboard(replayer):
-                if not args.json:
-                    print(f"replaying {len(replayer.times)} messages of {args.file} onto {len(set(replayer.key_map.values()))} "
-                          f"key(s) at x{args.rate:g}; control: {control_key}", file=sys.stderr, flush=True)
-                result = replayer.run(progress if show else None)
-        finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-        if show:
-            print(file=sys.stderr)
-        time.sleep(0.3)  # let zenoh hand the last reliable samples over before the session closes
+def _replay(args: argparse.Namespace, recording, replayer, client) -> int:
+    options = replayer.options
+    replayer.bind(client.bus)
+    if not args.force:
+        _refuse_live_targets(client, replayer)
+    control_key = _control_key(recording.prefix or client.keys.prefix, options)
+    client.bus.queryable(control_key, lambda key, payload: _on_control(replayer, payload))
+    show = sys.stderr.isatty() if args.progress is None else args.progress
+
+    def progress(r) -> None:
+        print(_progress_line(r), end="", file=sys.stderr, flush=True)
+
+    # Ctrl-C and SIGTERM end the replay where it is; the summary is still printed.
+    previous = {sig: signal.signal(sig, lambda *_: replayer.stop()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with _Keyboard(replayer):
+            if not args.json:
+                print(f"replaying {len(replayer.times)} messages of {args.file} onto {len(set(replayer.key_map.values()))} "
+                      f"key(s) at x{args.rate:g}; control: {control_key}", file=sys.stderr, flush=True)
+            result = replayer.run(progress if show else None)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if show:
+        print(file=sys.stderr)
+    time.sleep(0.3)  # let zenoh hand the last reliable samples over before the session closes
     data = {"sent": result.sent, "loops": result.loops_done, "wall_s": result.wall_s, "recorded_s": result.recorded_s,
             "speed_x_realtime": result.speed, "timing_error_us": result.timing_error_us, "stopped": result.stopped,
             "keys": result.keys}

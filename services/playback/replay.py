@@ -90,8 +90,9 @@ def output_key(key: str, remap: list[tuple[str, str]], prefix: str) -> str:
 class Replayer:
     """Plays a selection of a recording onto a bus; ``pause``/``resume``/``stop`` from any thread."""
 
-    def __init__(self, recording: Recording, bus: Bus, options: ReplayOptions,
+    def __init__(self, recording: Recording, bus: Bus | None, options: ReplayOptions,
                  clock: Callable[[], int] = time.perf_counter_ns) -> None:
+        """Select and load; ``bus`` may come later through ``bind`` (so a bad selection fails before connecting)."""
         if options.rate < 0:
             raise RecordingError(f"rate {options.rate:g} is negative: use a factor > 0, or 0 for as fast as possible")
         if options.loops < 0:
@@ -104,7 +105,9 @@ class Replayer:
         for key in self.key_map.values():
             check_key(key, "output key")
         self._load()
-        self._publishers = {topic: bus.publisher(out, control=True) for topic, out in self.key_map.items()}
+        self._publishers: dict = {}
+        if bus is not None:
+            self.bind(bus)
         self._pause = threading.Event()
         self._resume = threading.Event()
         self._stop = threading.Event()
@@ -163,6 +166,11 @@ class Replayer:
         self.topics = topics
         self.payloads = payloads
 
+    def bind(self, bus: Bus) -> None:
+        """Declare one reliable, blocking publisher per output key."""
+        self.bus = bus
+        self._publishers = {topic: bus.publisher(out, control=True) for topic, out in self.key_map.items()}
+
     @property
     def duration_ns(self) -> int:
         return int(self.times[-1])
@@ -214,6 +222,8 @@ class Replayer:
     # -- playing --------------------------------------------------------------------------------------
 
     def run(self, on_progress: Callable[[Replayer], None] | None = None, progress_period_s: float = 0.1) -> ReplayResult:
+        if not self._publishers:
+            raise RecordingError("the replayer has no bus: bind one first")
         o = self.options
         rate = o.rate
         n = len(self.times)
