@@ -29,7 +29,8 @@ def parse_args(service: str, argv: list[str] | None, extra: Callable[[argparse.A
     parser.add_argument("--endpoint", help="zenoh router endpoint, overrides [bus] endpoint")
     parser.add_argument("--ns", help="key namespace, overrides ns")
     parser.add_argument("--robot", help="robot name, overrides robot")
-    parser.add_argument("--mode", choices=["lockstep", "realtime"], help="overrides [gateway] mode")
+    parser.add_argument("--mode", choices=["lockstep", "realtime", "config"],
+                        help="overrides [gateway] mode (config: keep the config file's)")
     parser.add_argument("--lockstep-participants", metavar="NAMES",
                         help="comma-separated services the lockstep clock waits for, overrides [gateway] lockstep_participants")
     parser.add_argument("--log-level", default=os.environ.get("IMP_LOG_LEVEL", "WARNING"))
@@ -50,7 +51,7 @@ def session_config(args: argparse.Namespace) -> StackConfig:
     if args.endpoint:
         changes["bus"] = msgspec.structs.replace(config.bus, endpoint=args.endpoint)
     gateway = {}
-    if args.mode:
+    if args.mode and args.mode != "config":
         gateway["mode"] = args.mode
     if getattr(args, "lockstep_participants", None) is not None:
         gateway["lockstep_participants"] = [n.strip() for n in args.lockstep_participants.split(",") if n.strip()]

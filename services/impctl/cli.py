@@ -28,7 +28,12 @@ from services.impctl.errors import CliError
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: Modules that add their own commands: each has ``register(command)``, where ``command(name, func, help,
 #: description=None)`` returns the sub-parser to add arguments to (see ``build_parser``).
-COMMAND_MODULES: tuple[str, ...] = ("services.impctl.cmd_trajectory", "services.impctl.cmd_ft", "services.impctl.cmd_record")
+COMMAND_MODULES: tuple[str, ...] = (
+    "services.impctl.cmd_trajectory",
+    "services.impctl.cmd_up",
+    "services.impctl.cmd_ft",
+    "services.impctl.cmd_record",
+)
 BODIES = ("tcp", "tool", *(f"link{i}" for i in range(1, 8)))
 
 
@@ -91,8 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_globals(common, suppress=True)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
-    def command(name: str, func, help_text: str, description: str | None = None) -> argparse.ArgumentParser:
-        p = sub.add_parser(name, parents=[common], help=help_text, description=description or help_text)
+    def command(name: str, func, help_text: str, description: str | None = None, *,
+                with_globals: bool = True) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, parents=[common] if with_globals else [], help=help_text,
+                           description=description or help_text)
         p.set_defaults(func=func)
         return p
 

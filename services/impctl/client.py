@@ -184,20 +184,43 @@ class Client:
     # -- status -------------------------------------------------------------------------------------
 
     def status(self, window_s: float = 1.0) -> dict[str, Any]:
-        """Services alive, the latest state (and its rate over ``window_s``), controller status and config."""
+        """Every service (alive, output rate, last error), the robot state (and its rate over ``window_s``),
+        controller status and effective config."""
         state = self.sampler(self.keys.state)
         ctrl = self.sampler(self.keys.controller_status)
+        outputs = {name: self.sampler(f"{self.keys.prefix}/{topic}") for name, topic in SERVICE_OUTPUTS.items()
+                   if name not in ("gateway", "controller")}
+        last_error: dict[str, dict[str, Any]] = {}
+
+        def on_event(key: str, payload: bytes) -> None:
+            try:
+                event = decode(payload, Event)
+            except InvalidMessage:
+                return
+            if event.level == "error":
+                last_error[event.source or "?"] = {"code": event.code, "message": event.message, "seq": event.seq}
+
+        self.bus.subscribe(self.keys.events, on_event)
         t0 = time.monotonic()
         alive = self.alive()
         config = self.effective_config()
         remaining = window_s - (time.monotonic() - t0)
         if remaining > 0:
             time.sleep(remaining)
+        samplers = {"gateway": state, "controller": ctrl, **outputs}
+        services = {}
+        for name in sorted(set(SERVICE_OUTPUTS) | set(alive)):
+            sampler = samplers.get(name)
+            services[name] = {"alive": name in alive,
+                              "output": SERVICE_OUTPUTS.get(name),
+                              "rate_hz": _arrival_rate(*sampler.snapshot()) if sampler is not None else None,
+                              "last_error": last_error.get(name)}
         out = {
             "endpoint": self.endpoint,
             "prefix": self.keys.prefix,
             "alive": alive,
             "missing": [s for s in ("gateway", "controller", "trajectory") if s not in alive],
+            "services": services,
             "state": summarize_state(*state.snapshot()),
             "controller": summarize_status(*ctrl.snapshot()),
             "config": None if config is None else _without_header(msgspec.to_builtins(config)),
@@ -206,6 +229,21 @@ class Client:
             raise CliError(f"nothing answers for {self.keys.prefix} at {self.endpoint} (no service alive, no state): "
                            f"{START_HINT}")
         return out
+
+
+#: The key each service publishes steadily, whose arrival rate ``impctl status`` shows.
+SERVICE_OUTPUTS = {
+    "gateway": "robot/state",
+    "controller": "controller/status",
+    "trajectory": "trajectory/status",
+    "ft_estimator": "ft/wrench",
+}
+
+
+def _arrival_rate(count: int, first: tuple[float, bytes] | None, last: tuple[float, bytes] | None) -> float | None:
+    if count < 2 or first is None or last is None or last[0] <= first[0]:
+        return None
+    return (count - 1) / (last[0] - first[0])
 
 
 def _without_header(data: dict[str, Any]) -> dict[str, Any]:

@@ -31,6 +31,12 @@ def status_table(data: dict[str, Any]) -> str:
     alive = ", ".join(data["alive"]) or "none"
     missing = f"   (not alive: {', '.join(data['missing'])})" if data["missing"] else ""
     lines.append(f"{'services':<12}{alive}{missing}")
+    for name, svc in data.get("services", {}).items():
+        rate = "-" if svc["rate_hz"] is None else f"{svc['rate_hz']:.0f} Hz"
+        error = svc["last_error"]
+        said = f"  last error: {error['code']}: {error['message'][:80]}" if error else ""
+        lines.append(f"{'':<12}{name:<14}{'alive' if svc['alive'] else 'NOT ALIVE':<10} "
+                     f"{rate:>8} on {svc['output'] or '-'}{said}")
     s = data["state"]
     if s is None:
         lines.append(f"{'robot':<12}no state received")

@@ -1,0 +1,137 @@
+# The one description of a deployment of the stack.
+#
+#   docker compose -f deploy/compose.yaml up --build          # in containers (the default: the simulated arm)
+#   impctl up                                                  # the very same file as local processes
+#   impctl up --robot fri-mock                                 # through the FRI path, against the emulator
+#   IMP_ROBOT=fri IMP_FRI_ADDRESS=192.170.10.2 docker compose -f deploy/compose.yaml up
+#
+# Everything that changes per robot or mode comes from the variables below (with their defaults);
+# `impctl up` sets them from its options. Services reach the router by its name, `router`; zenoh's
+# multicast scouting is off in every service (endpoints are explicit).
+#
+#   IMP_ROBOT       sim | fri | fri-mock: which robot config of deploy/robots/ (default sim)
+#   IMP_MODE        lockstep | realtime | config (keep the robot config's mode; default)
+#   IMP_NS, IMP_NAME    key namespace and robot name (default lab, iiwa)
+#   IMP_ENDPOINT    where services find the router (default tcp/router:7447)
+#   IMP_LISTEN      where the router listens (default tcp/0.0.0.0:7447)
+#   IMP_CONFIG_DIR  the robot configs (default /app/deploy/robots in the image)
+#   IMP_RECORDINGS  where recordings land (default /recordings, the volume below)
+#   IMP_PARTICIPANTS    lockstep clock participants besides the controller (default trajectory)
+
+name: impedance-stack
+
+x-service: &service
+  image: impedance-stack:${IMP_TAG:-local}
+  build:
+    context: ..
+    dockerfile: deploy/Dockerfile
+  init: true
+  restart: on-failure
+  environment:
+    OPENBLAS_NUM_THREADS: "1"
+    OMP_NUM_THREADS: "1"
+    PYTHONUNBUFFERED: "1"
+  stop_signal: SIGINT
+  stop_grace_period: 10s
+
+x-health: &health
+  interval: 2s
+  timeout: 5s
+  retries: 15
+  start_period: 5s
+
+services:
+  router:
+    <<: *service
+    restart: unless-stopped
+    command: ["python", "-m", "services.router", "--listen", "${IMP_LISTEN:-tcp/0.0.0.0:7447}"]
+    ports:
+      - "127.0.0.1:7447:7447"
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "services.health", "--listen", "${IMP_LISTEN:-tcp/0.0.0.0:7447}"]
+
+  recorder:
+    <<: *service
+    command: ["python", "-m", "services.recorder", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
+              "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
+              "--out", "${IMP_RECORDINGS:-/recordings}"]
+    volumes:
+      - ../recordings:/recordings
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "services.health", "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}",
+             "--alive", "${IMP_NS:-lab}/${IMP_NAME:-iiwa}/@alive/recorder"]
+
+  fri_mock:
+    <<: *service
+    profiles: ["fri-mock"]
+    command: ["python", "-m", "services.fri_mock", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
+              "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}"]
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "services.health", "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}",
+             "--alive", "${IMP_NS:-lab}/${IMP_NAME:-iiwa}/@alive/fri_mock"]
+
+  gateway:
+    <<: *service
+    command: ["python", "-m", "services.gateway", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
+              "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
+              "--mode", "${IMP_MODE:-config}", "--lockstep-participants", "${IMP_PARTICIPANTS:-trajectory}"]
+    # The FRI backend answers the robot controller on UDP 30200 (host network for a real robot).
+    ports:
+      - "30200:30200/udp"
+    depends_on:
+      router:
+        condition: service_healthy
+      recorder:
+        condition: service_healthy
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "services.health", "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}",
+             "--alive", "${IMP_NS:-lab}/${IMP_NAME:-iiwa}/@alive/gateway"]
+
+  controller:
+    <<: *service
+    command: ["python", "-m", "services.controller", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
+              "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
+              "--mode", "${IMP_MODE:-config}"]
+    depends_on:
+      gateway:
+        condition: service_healthy
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "services.health", "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}",
+             "--alive", "${IMP_NS:-lab}/${IMP_NAME:-iiwa}/@alive/controller"]
+
+  trajectory:
+    <<: *service
+    command: ["python", "-m", "services.trajectory", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
+              "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
+              "--mode", "${IMP_MODE:-config}", "--lockstep-participants", "${IMP_PARTICIPANTS:-trajectory}"]
+    depends_on:
+      controller:
+        condition: service_healthy
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "services.health", "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}",
+             "--alive", "${IMP_NS:-lab}/${IMP_NAME:-iiwa}/@alive/trajectory"]
+
+  ft_estimator:
+    <<: *service
+    command: ["python", "-m", "services.ft_estimator", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
+              "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
+              "--mode", "${IMP_MODE:-config}"]
+    depends_on:
+      gateway:
+        condition: service_healthy
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "services.health", "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}",
+             "--alive", "${IMP_NS:-lab}/${IMP_NAME:-iiwa}/@alive/ft_estimator"]

@@ -1,0 +1,220 @@
+"""``impctl up``, ``impctl down``, ``impctl logs``: run deploy/compose.yaml as local processes."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from services.impctl.errors import CliError
+from services.impctl.launcher import ROOT, LaunchError, port_in_use
+
+DEFAULT_COMPOSE = ROOT / "deploy" / "compose.yaml"
+ROBOTS = ("sim", "fri", "fri-mock")
+
+
+def register(command) -> None:
+    p = command("up", cmd_up, "run deploy/compose.yaml (the whole stack) as local processes",
+                "Run the services of a compose file as local processes: start order from depends_on, readiness "
+                "from the health checks (liveliness tokens), restart policies honoured, a live status line, and on "
+                "Ctrl-C or SIGTERM a shutdown in reverse order that lets the recorder finalise. --robot picks the "
+                "robot config deploy/robots/<robot>.toml and enables the compose profile of that name.",
+                with_globals=False)
+    p.add_argument("-f", "--file", default=str(DEFAULT_COMPOSE), metavar="COMPOSE", help="compose file (default: %(default)s)")
+    p.add_argument("--robot", choices=ROBOTS, default="sim", help="which robot: simulated, real (FRI) or the FRI emulator")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], help="clock mode (default: the robot config's)")
+    p.add_argument("--ns", default="lab", help="key namespace (default: %(default)s)")
+    p.add_argument("--name", default="iiwa", help="robot name in the keys (default: %(default)s)")
+    p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default: %(default)s)")
+    p.add_argument("--address", metavar="IP", help="the robot controller's address (--robot fri)")
+    p.add_argument("--profile", action="append", default=[], help="also enable this compose profile (repeatable)")
+    p.add_argument("--config-dir", default=str(ROOT / "deploy" / "robots"), metavar="DIR",
+                   help="where the robot configs are (default: %(default)s)")
+    p.add_argument("--recordings", default=str(ROOT / "recordings"), metavar="DIR", help="where recordings land")
+    p.add_argument("-d", "--detach", action="store_true", help="run in the background; stop with `impctl down`")
+    p.add_argument("--state-dir", default=".impctl", metavar="DIR", help="state and logs of the launch (default: %(default)s)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop by itself after S seconds")
+    p.add_argument("--start-timeout", type=float, default=90.0, metavar="S", help="how long start-up may take")
+    p.add_argument("--json", action="store_true", help="JSON lines on stdout")
+    p.add_argument("--no-echo", action="store_true", help="do not echo the services' output (it is in the logs)")
+
+    p = command("down", cmd_down, "stop a launch started with `impctl up --detach`", with_globals=False)
+    p.add_argument("--state-dir", default=".impctl", metavar="DIR", help="the launch's state directory (default: %(default)s)")
+    p.add_argument("--timeout", type=float, default=60.0, metavar="S", help="how long to wait for it to stop")
+    p.add_argument("--json", action="store_true", help="JSON on stdout")
+
+    p = command("logs", cmd_logs, "print a service's output from an `impctl up` launch", with_globals=False)
+    p.add_argument("service", help="service name, as in the compose file")
+    p.add_argument("--state-dir", default=".impctl", metavar="DIR", help="the launch's state directory (default: %(default)s)")
+    p.add_argument("-n", "--lines", type=int, default=50, help="how many lines from the end (default: %(default)s)")
+    p.add_argument("-f", "--follow", action="store_true", help="keep printing new lines until Ctrl-C")
+    p.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
+
+
+def interpolation_env(args: argparse.Namespace) -> dict[str, str]:
+    """The variables compose.yaml reads, set for a launch on this machine."""
+    endpoint = f"tcp/127.0.0.1:{args.port}"
+    env = dict(os.environ)
+    env.update({"IMP_ROBOT": args.robot, "IMP_NS": args.ns, "IMP_NAME": args.name, "IMP_ENDPOINT": endpoint,
+                "IMP_LISTEN": endpoint, "IMP_CONFIG_DIR": str(Path(args.config_dir).resolve()),
+                "IMP_RECORDINGS": str(Path(args.recordings).resolve())})
+    if args.mode:
+        env["IMP_MODE"] = args.mode
+    if args.address:
+        env["IMP_FRI_ADDRESS"] = args.address
+    return env
+
+
+def _check_robot_config(args: argparse.Namespace) -> Path:
+    from common.config import ConfigError, load_config
+
+    path = Path(args.config_dir) / f"{args.robot}.toml"
+    if not path.is_file():
+        raise CliError(f"no robot config {path}: --robot {args.robot} needs it (see deploy/robots/)")
+    try:
+        load_config(path)
+    except ConfigError as exc:
+        raise CliError(" ".join(str(exc).split())) from None
+    return path
+
+
+def _state_dir(args: argparse.Namespace) -> Path:
+    path = Path(args.state_dir).resolve()
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _running(state_dir: Path) -> dict | None:
+    """The state of the launch in ``state_dir`` if its supervisor still runs, else None."""
+    try:
+        data = json.loads((state_dir / "up.json").read_text())
+    except (OSError, ValueError):
+        return None
+    try:
+        os.kill(int(data["pid"]), 0)
+    except (OSError, KeyError, ValueError, TypeError):
+        return None
+    return data if data.get("state") in ("starting", "ready", "stopping") else None
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from services.impctl.compose import ComposeError, load_compose
+    from services.impctl.supervisor import Supervisor, UpOptions
+
+    env = interpolation_env(args)
+    try:
+        deployment = load_compose(args.file, env, {args.robot, *args.profile})
+    except ComposeError as exc:
+        raise CliError(" ".join(str(exc).split())) from None
+    robot_config = _check_robot_config(args)
+    state_dir = _state_dir(args)
+    other = _running(state_dir)
+    if other is not None:
+        raise CliError(f"a launch is already running from {state_dir} (pid {other['pid']}): `impctl down "
+                       f"--state-dir {args.state_dir}` first, or use another --state-dir")
+    if port_in_use(args.port):
+        raise CliError(f"port {args.port} on 127.0.0.1 is already in use (another stack or zenoh router?): stop it, "
+                       f"or choose another port with --port")
+    if args.detach:
+        return _detach(args, state_dir)
+    from common.config import load_config
+
+    mode = args.mode or load_config(robot_config).gateway.mode
+    options = UpOptions(prefix=f"{args.ns}/{args.name}", endpoint=env["IMP_ENDPOINT"], state_dir=state_dir,
+                        duration_s=args.duration, start_timeout_s=args.start_timeout, json=args.json,
+                        echo=not args.no_echo, description=f"{args.robot}, {mode}")
+    try:
+        return Supervisor(deployment, options).run()
+    except LaunchError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _detach(args: argparse.Namespace, state_dir: Path) -> int:
+    argv = [sys.executable, "-m", "services.impctl", "up", "-f", args.file, "--robot", args.robot, "--ns", args.ns,
+            "--name", args.name, "--port", str(args.port), "--config-dir", args.config_dir, "--recordings",
+            args.recordings, "--state-dir", str(state_dir), "--start-timeout", str(args.start_timeout), "--no-echo"]
+    for flag, value in (("--mode", args.mode), ("--address", args.address), ("--duration", args.duration)):
+        if value is not None:
+            argv += [flag, str(value)]
+    for profile in args.profile:
+        argv += ["--profile", profile]
+    (state_dir / "up.json").unlink(missing_ok=True)
+    with open(state_dir / "up.log", "w") as log:
+        proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                start_new_session=True, cwd=os.getcwd())
+    deadline = time.monotonic() + args.start_timeout + 10.0
+    while time.monotonic() < deadline:
+        try:
+            data = json.loads((state_dir / "up.json").read_text())
+        except (OSError, ValueError):
+            data = {}
+        if data.get("state") == "ready":
+            if args.json:
+                print(json.dumps({"event": "ready", "pid": proc.pid, "state_dir": str(state_dir), **data}), flush=True)
+            else:
+                print(f"impctl up: ready in the background (pid {proc.pid}); `impctl logs SERVICE`, `impctl down` "
+                      f"(state in {state_dir})")
+            return 0
+        if proc.poll() is not None or data.get("state") in ("failed", "stopped"):
+            proc.wait(timeout=30)
+            tail = (state_dir / "up.log").read_text(errors="replace").strip().splitlines()[-8:]
+            raise CliError("the background launch failed: " + " | ".join(tail))
+        time.sleep(0.2)
+    raise CliError(f"the background launch did not get ready within {args.start_timeout:g} s (see {state_dir}/up.log)")
+
+
+def cmd_down(args: argparse.Namespace) -> int:
+    state_dir = Path(args.state_dir).resolve()
+    data = _running(state_dir)
+    if data is None:
+        raise CliError(f"nothing is up from {state_dir} (no running launch recorded there)")
+    pid = int(data["pid"])
+    os.kill(pid, signal.SIGTERM)
+    deadline = time.monotonic() + args.timeout
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except OSError:
+            break
+        time.sleep(0.1)
+    else:
+        raise CliError(f"the launch (pid {pid}) did not stop within {args.timeout:g} s")
+    try:
+        final = json.loads((state_dir / "up.json").read_text())
+    except (OSError, ValueError):
+        final = {}
+    if args.json:
+        print(json.dumps({"event": "down", "pid": pid, **final}), flush=True)
+    else:
+        print(f"impctl down: stopped the launch (pid {pid}): " + ", ".join(final.get("services", {})))
+    return 0
+
+
+def cmd_logs(args: argparse.Namespace) -> int:
+    state_dir = Path(args.state_dir).resolve()
+    path = state_dir / "logs" / f"{args.service}.log"
+    if not path.is_file():
+        known = sorted(p.stem for p in (state_dir / "logs").glob("*.log")) if (state_dir / "logs").is_dir() else []
+        raise CliError(f"no log for {args.service!r} in {state_dir / 'logs'}"
+                       + (f" (services: {', '.join(known)})" if known else " (nothing was launched from there)"))
+    with open(path, encoding="utf-8", errors="replace") as f:
+        lines = f.readlines()
+        sys.stdout.writelines(lines[-args.lines:] if args.lines > 0 else lines)
+        sys.stdout.flush()
+        if not args.follow:
+            return 0
+        try:
+            while True:
+                line = f.readline()
+                if line:
+                    sys.stdout.write(line)
+                    sys.stdout.flush()
+                else:
+                    time.sleep(0.2)
+        except KeyboardInterrupt:
+            return 0

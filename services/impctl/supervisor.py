@@ -1,0 +1,376 @@
+"""``impctl up``: a compose deployment run as local processes, supervised.
+
+Start order from ``depends_on``; each dependency waited for as its condition says (started, healthy by
+its health check: a port that accepts, or a liveliness token). During start-up a service that exits
+ends the launch with its last lines of output (a missing model, a bad config, a port in use). Once
+ready, restart policies apply: ``on-failure[:N]`` restarts after a non-zero exit (or a signal),
+``always`` and ``unless-stopped`` after any exit, with a growing back-off. On Ctrl-C, SIGTERM or after
+``duration_s`` the services stop in reverse start order (SIGINT, then SIGTERM, then SIGKILL after a
+grace period each), so the recorder, started early, finalises its file after the others stopped.
+
+The state of a launch (supervisor pid, services, pids, restarts) is kept in ``<state_dir>/up.json`` and
+every service's output in ``<state_dir>/logs/<service>.log``, for ``impctl down`` and ``impctl logs``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+from services.impctl.compose import Deployment, ServiceSpec
+from services.impctl.launcher import ROOT, Child, LaunchError, _die_with_parent
+
+STATE_FILE = "up.json"
+
+
+@dataclass
+class UpOptions:
+    prefix: str
+    """``<ns>/<robot>`` of the deployment: where its robot state is watched."""
+    endpoint: str
+    state_dir: Path
+    duration_s: float | None = None
+    start_timeout_s: float = 60.0
+    grace_s: float = 5.0
+    json: bool = False
+    echo: bool = True
+    """Echo the services' output on stderr (off when detached: it goes to the log files only)."""
+    status_period_s: float = 1.0
+    python: str = sys.executable
+    description: str = ""
+
+
+@dataclass
+class Running:
+    spec: ServiceSpec
+    child: Child | None = None
+    status: str = "waiting"
+    """waiting, starting, up, exited, restarting, failed, stopped."""
+    restarts: int = 0
+    exit_code: int | None = None
+    restart_at: float | None = None
+    last_health: float = 0.0
+    started_at: float = 0.0
+    history: list[dict] = field(default_factory=list)
+
+
+class Supervisor:
+    def __init__(self, deployment: Deployment, options: UpOptions, out: TextIO | None = None,
+                 err: TextIO | None = None) -> None:
+        self.d, self.o = deployment, options
+        self.out, self.err = out or sys.stdout, err or sys.stderr
+        self.services = {name: Running(deployment.services[name]) for name in deployment.order}
+        self.stop_event = threading.Event()
+        self.bus = None
+        self._lock = threading.Lock()
+        self._logs: dict[str, Any] = {}
+        self._tty = not options.json and hasattr(self.out, "isatty") and self.out.isatty()
+        self._line_drawn = False
+        self.state = "starting"
+        self.started = time.monotonic()
+
+    # -- output -------------------------------------------------------------------------------------
+
+    def say(self, text: str) -> None:
+        with self._lock:
+            self._clear_line()
+            if not self.o.json:
+                print(text, file=self.out, flush=True)
+
+    def emit(self, event: str, **data: Any) -> None:
+        if self.o.json:
+            with self._lock:
+                print(json.dumps({"event": event, **data}), file=self.out, flush=True)
+
+    def _clear_line(self) -> None:
+        if self._line_drawn:
+            self.out.write("\r\033[K")
+            self.out.flush()
+            self._line_drawn = False
+
+    def _echo(self, name: str, line: str) -> None:
+        log = self._logs.get(name)
+        if log is not None:
+            try:
+                log.write(line + "\n")
+                log.flush()
+            except (OSError, ValueError):
+                pass
+        if self.o.echo:
+            with self._lock:
+                self._clear_line()
+                print(f"[{name}] {line}", file=self.err, flush=True)
+
+    def _write_state(self) -> None:
+        data = {
+            "pid": os.getpid(), "state": self.state, "compose": str(self.d.path), "endpoint": self.o.endpoint,
+            "prefix": self.o.prefix, "description": self.o.description, "logs": str(self.o.state_dir / "logs"),
+            "services": {n: {"pid": r.child.pid if r.child else None, "status": r.status, "restarts": r.restarts,
+                             "exit_code": r.exit_code, "restart": r.spec.restart} for n, r in self.services.items()},
+        }
+        tmp = self.o.state_dir / (STATE_FILE + ".tmp")
+        tmp.write_text(json.dumps(data, indent=1))
+        tmp.replace(self.o.state_dir / STATE_FILE)
+
+    # -- processes ----------------------------------------------------------------------------------
+
+    def _env(self, spec: ServiceSpec) -> dict[str, str]:
+        env = dict(os.environ)
+        env.update(spec.environment)
+        env["PYTHONUNBUFFERED"] = "1"
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
+        return env
+
+    def _argv(self, spec: ServiceSpec) -> list[str]:
+        argv = list(spec.command)
+        if argv[0] in ("python", "python3"):
+            argv[0] = self.o.python  # the interpreter (and virtualenv) impctl runs in
+        return argv
+
+    def _spawn(self, running: Running) -> None:
+        name = running.spec.name
+        if name not in self._logs:
+            self._logs[name] = open(self.o.state_dir / "logs" / f"{name}.log", "a", encoding="utf-8")  # noqa: SIM115
+        try:
+            child = Child(name, self._argv(running.spec), self._env(running.spec), _die_with_parent())
+        except OSError as exc:
+            raise LaunchError(f"{name}: cannot start {running.spec.command[0]!r}: {exc.strerror or exc}") from None
+        child.start_readers(self._echo)
+        running.child, running.status, running.started_at = child, "starting", time.monotonic()
+        running.exit_code, running.restart_at = None, None
+        self._echo(name, f"--- started pid {child.pid}: {' '.join(running.spec.command)}")
+
+    def _healthy(self, running: Running) -> bool:
+        check = running.spec.health
+        if check is None:
+            return running.child is not None and running.child.proc.poll() is None
+        if check.listen is not None:
+            return check.port_ok()
+        if self.bus is None:
+            from common.bus import ZenohBus
+            from common.config import BusConfig
+
+            self.bus = ZenohBus(BusConfig(endpoint=self.o.endpoint), mode="client")
+        return check.token_ok(self.bus, timeout_s=0.3)
+
+    def _exited(self, running: Running, during: str) -> LaunchError:
+        child = running.child
+        child.drain(0.5)
+        code = child.proc.returncode
+        how = f"was killed by {signal.Signals(-code).name}" if code < 0 else f"exited with code {code}"
+        return LaunchError(f"{running.spec.name} {how} {during}", child.last_lines())
+
+    def _condition_met(self, dep: str, condition: str) -> bool:
+        r = self.services[dep]
+        if condition == "service_started":
+            return r.child is not None
+        if condition == "service_completed_successfully":
+            return r.child is not None and r.child.proc.poll() == 0
+        return r.status == "up"
+
+    # -- start --------------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        deadline = time.monotonic() + self.o.start_timeout_s
+        pending = list(self.d.order)
+        while pending or any(r.status == "starting" for r in self.services.values()):
+            if self.stop_event.is_set():
+                raise KeyboardInterrupt
+            for r in self.services.values():
+                if r.child is not None and r.status == "starting":
+                    if r.child.proc.poll() is not None and r.spec.name not in self._completed_ok():
+                        raise self._exited(r, "during start-up")
+                    if self._healthy(r):
+                        r.status = "up"
+                        self.say(f"impctl up: {r.spec.name} is up (pid {r.child.pid})")
+                        self._write_state()
+            for name in list(pending):
+                spec = self.d.services[name]
+                if all(self._condition_met(dep, cond) for dep, cond in spec.depends_on.items()):
+                    self._spawn(self.services[name])
+                    pending.remove(name)
+                    self._write_state()
+            if time.monotonic() > deadline:
+                late = [r for r in self.services.values() if r.status in ("starting", "waiting")]
+                r = late[0]
+                what = "never started: it waits for " + ", ".join(
+                    f"{d} ({c})" for d, c in r.spec.depends_on.items() if not self._condition_met(d, c)) \
+                    if r.child is None else self._health_text(r)
+                raise LaunchError(f"{r.spec.name} did not come up within {self.o.start_timeout_s:g} s: {what}",
+                                  r.child.last_lines() if r.child else [])
+            self.stop_event.wait(0.1)
+
+    def _completed_ok(self) -> set[str]:
+        return {n for n, r in self.services.items() if r.child is not None and r.child.proc.poll() == 0}
+
+    @staticmethod
+    def _health_text(r: Running) -> str:
+        check = r.spec.health
+        if check is None:
+            return "not running"
+        if check.listen is not None:
+            return f"nothing accepts on {check.listen}"
+        return f"no liveliness token {check.alive}"
+
+    # -- supervision --------------------------------------------------------------------------------
+
+    def _supervise_once(self) -> None:
+        now = time.monotonic()
+        for r in self.services.values():
+            if r.child is None:
+                continue
+            code = r.child.proc.poll()
+            if r.status in ("up", "starting") and code is not None:
+                r.child.drain(0.5)
+                r.exit_code = code
+                how = f"killed by {signal.Signals(-code).name}" if code < 0 else f"exit code {code}"
+                restart = r.spec.restart in ("always", "unless-stopped") or (r.spec.restart == "on-failure" and code != 0)
+                if restart and r.spec.max_restarts is not None and r.restarts >= r.spec.max_restarts:
+                    restart = False
+                    how += f", {r.restarts} restarts used up"
+                if restart:
+                    delay = min(0.5 * 2 ** min(r.restarts, 4), 5.0)
+                    r.status, r.restart_at = "restarting", now + delay
+                    self.say(f"impctl up: {r.spec.name} stopped ({how}); restarting in {delay:g} s ({r.spec.restart})")
+                else:
+                    r.status = "failed" if code != 0 else "exited"
+                    self.say(f"impctl up: {r.spec.name} stopped ({how}); not restarted (restart: {r.spec.restart})")
+                self.emit("service_exit", service=r.spec.name, exit_code=code, restarting=restart)
+                self._write_state()
+            elif r.status == "restarting" and now >= r.restart_at:
+                r.restarts += 1
+                r.child.close_pipes()
+                self._spawn(r)
+                self.emit("service_restart", service=r.spec.name, restarts=r.restarts, pid=r.child.pid)
+                self._write_state()
+            elif r.status == "starting" and now - r.last_health > 0.5:
+                r.last_health = now
+                if self._healthy(r):
+                    r.status = "up"
+                    self.say(f"impctl up: {r.spec.name} is up again (pid {r.child.pid}, restart {r.restarts})")
+                    self._write_state()
+
+    def status(self, robot: dict | None) -> dict:
+        return {"state": self.state, "uptime_s": round(time.monotonic() - self.started, 1),
+                "services": {n: {"status": r.status, "pid": r.child.pid if r.child else None, "restarts": r.restarts}
+                             for n, r in self.services.items()},
+                "robot": robot}
+
+    def _status_line(self, status: dict) -> str:
+        from services.impctl.render import sim_line
+
+        parts = []
+        for name, s in status["services"].items():
+            mark = {"up": "up", "starting": "starting", "restarting": "restarting"}.get(s["status"], s["status"].upper())
+            parts.append(f"{name} {mark}" + (f" ({s['restarts']}x)" if s["restarts"] else ""))
+        return f"{status['uptime_s']:.0f} s | " + ", ".join(parts) + " | " + sim_line(status["robot"])
+
+    def monitor(self) -> None:
+        from services.impctl.client import Sampler, summarize_state
+
+        sampler = Sampler()
+        if self.bus is None:
+            self._healthy(next(iter(self.services.values())))  # opens the session if no check did
+        if self.bus is not None:
+            self.bus.subscribe(f"{self.o.prefix}/robot/state", sampler)
+        started = time.monotonic()
+        next_status = started + self.o.status_period_s
+        while not self.stop_event.is_set():
+            if self.o.duration_s is not None and time.monotonic() - started >= self.o.duration_s:
+                break
+            self._supervise_once()
+            if time.monotonic() >= next_status:
+                next_status += self.o.status_period_s
+                robot = summarize_state(*sampler.snapshot())
+                sampler.reset()
+                status = self.status(robot)
+                if self.o.json:
+                    self.emit("status", **status)
+                elif self._tty:
+                    with self._lock:
+                        self.out.write("\r\033[K" + self._status_line(status)[: 200])
+                        self.out.flush()
+                        self._line_drawn = True
+                else:
+                    self.say(self._status_line(status))
+            self.stop_event.wait(0.1)
+
+    # -- stop ---------------------------------------------------------------------------------------
+
+    def shutdown(self) -> dict[str, Any]:
+        self.state = "stopping"
+        self._write_state()
+        if self.bus is not None:
+            try:
+                self.bus.close()
+            except Exception:  # closing must not keep the services running
+                pass
+            self.bus = None
+        results = {}
+        for name in reversed(self.d.order):
+            r = self.services[name]
+            if r.child is None:
+                continue
+            code, how = r.child.stop(self.o.grace_s)
+            r.child.drain(0.5)
+            r.child.close_pipes()
+            r.status = "stopped"
+            results[name] = {"pid": r.child.pid, "exit_code": code, "stopped_by": how, "restarts": r.restarts}
+        for log in self._logs.values():
+            log.close()
+        return results
+
+    def run(self, install_signals: bool = True) -> int:
+        previous = {}
+        if install_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+                previous[sig] = signal.signal(sig, lambda *_: self.stop_event.set())
+        (self.o.state_dir / "logs").mkdir(parents=True, exist_ok=True)
+        code = 0
+        try:
+            self._write_state()
+            self.start()
+            self.state = "ready"
+            self._write_state()
+            pids = {n: r.child.pid for n, r in self.services.items() if r.child}
+            self.emit("ready", endpoint=self.o.endpoint, prefix=self.o.prefix, pids=pids, compose=str(self.d.path))
+            self.say(f"impctl up: ready at {self.o.endpoint} as {self.o.prefix} ({self.o.description}); pids: "
+                     + ", ".join(f"{n} {p}" for n, p in pids.items()) + "; Ctrl-C to stop")
+            self.monitor()
+        except LaunchError as exc:
+            self.state = "failed"
+            with self._lock:
+                self._clear_line()
+                print(f"impctl up: {exc}", file=self.err, flush=True)
+                for line in exc.detail:
+                    print(f"    {line}", file=self.err, flush=True)
+            code = 1
+        except KeyboardInterrupt:
+            pass  # a stop during start-up is a normal stop
+        except Exception as exc:  # the services must still be stopped
+            self.state = "failed"
+            print(f"impctl up: {' '.join(str(exc).split()) or type(exc).__name__}", file=self.err, flush=True)
+            code = 1
+        finally:
+            with self._lock:
+                self._clear_line()
+            running = [n for n in reversed(self.d.order) if self.services[n].child is not None]
+            if running:
+                self.say("impctl up: stopping " + ", ".join(running))
+            results = self.shutdown()
+            self.state = "stopped" if code == 0 else "failed"
+            self._write_state()
+            self.emit("stopped", services=results, exit_code=code)
+            forced = [n for n, r in results.items() if r["stopped_by"] in ("SIGTERM", "SIGKILL")]
+            if running:
+                self.say("impctl up: stopped" + (f" ({', '.join(forced)} needed SIGTERM/SIGKILL)" if forced else ""))
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        return code
