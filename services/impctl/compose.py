@@ -22,7 +22,6 @@ from services.health import HealthCheck, HealthError
 from services.health import parse as parse_health
 
 CONDITIONS = ("service_started", "service_healthy", "service_completed_successfully")
-_VAR = re.compile(r"\$(?:(?P<escaped>\$)|(?P<plain>[A-Za-z_][A-Za-z0-9_]*)|\{(?P<braced>[^}]*)\})")
 _BRACED = re.compile(r"^(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?:(?P<op>:-|-|:\?|\?)(?P<arg>.*))?$", re.S)
 
 
@@ -53,27 +52,56 @@ class Deployment:
 
 
 def interpolate(text: str, env: Mapping[str, str], where: str) -> str:
-    """Substitute variables in ``text`` as compose does; raise ``ComposeError`` for ``${VAR:?msg}`` and bad syntax."""
+    """Substitute variables in ``text`` as compose does (defaults may nest: ``${A:-${B}}``); raise
+    ``ComposeError`` for ``${VAR:?message}`` and bad syntax."""
+    out: list[str] = []
+    i = 0
+    while i < len(text):
+        c = text[i]
+        if c != "$":
+            out.append(c)
+            i += 1
+            continue
+        if text.startswith("$$", i):
+            out.append("$")
+            i += 2
+            continue
+        plain = re.match(r"\$([A-Za-z_][A-Za-z0-9_]*)", text[i:])
+        if plain:
+            out.append(env.get(plain[1], ""))
+            i += plain.end()
+            continue
+        if not text.startswith("${", i):
+            out.append(c)
+            i += 1
+            continue
+        depth, j = 1, i + 2
+        while j < len(text) and depth:
+            if text.startswith("${", j):
+                depth, j = depth + 1, j + 2
+                continue
+            depth -= text[j] == "}"
+            j += 1
+        if depth:
+            raise ComposeError(f"{where}: unterminated interpolation {text[i:]!r}")
+        out.append(_braced(text[i + 2:j - 1], env, where))
+        i = j
+    return "".join(out)
 
-    def substitute(match: re.Match) -> str:
-        if match["escaped"]:
-            return "$"
-        if match["plain"]:
-            return env.get(match["plain"], "")
-        braced = _BRACED.match(match["braced"])
-        if braced is None:
-            raise ComposeError(f"{where}: invalid interpolation ${{{match['braced']}}}")
-        name, op, arg = braced["name"], braced["op"], braced["arg"] or ""
-        value = env.get(name)
-        if op == ":-":
-            return value if value else interpolate(arg, env, where)
-        if op == "-":
-            return value if value is not None else interpolate(arg, env, where)
-        if op in (":?", "?") and (value is None or (op == ":?" and not value)):
-            raise ComposeError(f"{where}: variable {name} is required: {arg or 'not set'}")
-        return value or ""
 
-    return _VAR.sub(substitute, text)
+def _braced(body: str, env: Mapping[str, str], where: str) -> str:
+    braced = _BRACED.match(body)
+    if braced is None:
+        raise ComposeError(f"{where}: invalid interpolation ${{{body}}}")
+    name, op, arg = braced["name"], braced["op"], braced["arg"] or ""
+    value = env.get(name)
+    if op == ":-":
+        return value if value else interpolate(arg, env, where)
+    if op == "-":
+        return value if value is not None else interpolate(arg, env, where)
+    if op in (":?", "?") and (value is None or (op == ":?" and not value)):
+        raise ComposeError(f"{where}: variable {name} is required: {arg or 'not set'}")
+    return value or ""
 
 
 def _walk(node, env: Mapping[str, str], where: str):
