@@ -34,6 +34,7 @@ class FtEstimatorNode:
         self._put_ack = bus.publisher(self.keys.clock_ack, control=True)
         bus.subscribe(self.keys.ft_zero, self._on_zero)
         bus.queryable(self.keys.ft_zero, self._on_zero_query)
+        bus.queryable(self.keys.key("ft", "config"), lambda k, p: encode(config.ft))
         bus.subscribe(self.keys.state, self._on_state)
         bus.declare_token(self.keys.alive(SOURCE))
 
