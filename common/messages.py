@@ -66,6 +66,8 @@ class RobotState(Message, kw_only=True):
     cycles_late: int = 0
     cycles_missed: int = 0
     sample_time_s: float = 0.001
+    fri: FriStatus | None = None
+    """FRI backend only: the session as the robot controller reports it, and the gateway's own view of it."""
 
 
 class JointTorqueCommand(Message, kw_only=True):
@@ -284,6 +286,9 @@ class TrajectoryStatus(Message, kw_only=True):
     overlay_id: str = ""
     overlay_state: Literal["off", "fading_in", "on", "fading_out"] = "off"
     warnings: list[str] = msgspec.field(default_factory=list)
+    last_goal_id: str = ""
+    """The goal that ended last, and how (``done``, ``timeout``, ...): also in idle statuses."""
+    last_goal_state: str = ""
 
 
 # -- force/torque estimator ----------------------------------------------------------------------
@@ -340,6 +345,98 @@ class FtZero(Message, kw_only=True):
     clear: bool = False
 
 
+# -- FRI ------------------------------------------------------------------------------------------
+
+FriSessionState = Literal["IDLE", "MONITORING_WAIT", "MONITORING_READY", "COMMANDING_WAIT", "COMMANDING_ACTIVE"]
+FriQuality = Literal["POOR", "FAIR", "GOOD", "EXCELLENT"]
+FriHoldReason = Literal["", "not_commanding", "start_guard", "reentry", "velocity_limit", "stale_command",
+                        "safety_state", "command_mode"]
+
+
+class FriStatus(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    """The FRI part of ``RobotState`` (``fri``): what the robot controller reported in the monitoring message
+    of this step, and what the gateway answered. Enum values carry KUKA's names without a prefix."""
+
+    version: str
+    """The FRI version the gateway is configured for (what it sends)."""
+    session_state: FriSessionState
+    quality: FriQuality
+    safety_state: str = "NORMAL_OPERATION"
+    operation_mode: str = ""
+    control_mode: str = ""
+    command_mode: str = ""
+    """The client command mode the robot application chose (``TORQUE``, ``JOINT_POSITION``, ...)."""
+    overlay_type: str = ""
+    drive_state: Literal["OFF", "TRANSITIONING", "ACTIVE", ""] = ""
+    """Summary over the joints: OFF if all are off, ACTIVE if all are active, else TRANSITIONING."""
+    send_period_s: float = 0.0
+    receive_multiplier: int = 1
+    robot_sequence_counter: int = 0
+    """``header.sequenceCounter`` of this monitoring message (the robot's own counter, uint32)."""
+    client_sequence_counter: int = 0
+    """Counter of the reply sent for this step (the gateway's, +1 per reply sent)."""
+    replied: bool = False
+    ipo_q_rad: JointVec | None = None
+    """The robot's interpolator position, present while a joint overlay runs [rad]."""
+    q_commanded_sent_rad: JointVec | None = None
+    """Joint position the gateway sent in this step's reply [rad]."""
+    tau_commanded_robot_nm: JointVec | None = None
+    """The robot's own report of the commanded torque (``commandedTorque``) [N m]."""
+    wrench_external_robot: Vec6 | None = None
+    """FRI 2.7 ``externalForce`` as the robot sends it (frame and sign as the robot application sets them)."""
+    tracking_performance: float = 0.0
+    command_age_s: float | None = None
+    """Age of the controller command used in this step, in robot time; None when there is none."""
+    hold_reason: FriHoldReason = "not_commanding"
+    """Why the controller's torque is not applied this step; empty while it is."""
+    torque_ramp: float = 0.0
+    """Factor 0..1 on the controller's torque: it ramps in after every hold."""
+    reply_latency_us: float = 0.0
+    """From the datagram's arrival (kernel timestamp) to the reply's send, this step [us]."""
+    datagrams_rejected: int = 0
+    monitoring_lost: int = 0
+    """Monitoring messages missing from the robot's sequence since the gateway started."""
+
+
+class FriResume(Message, kw_only=True):
+    """Resume applying controller torques after a hold that needs a person (re-entry into commanding, velocity
+    limit), by put (or confirming get) on ``<ns>/<robot>/gateway/resume``."""
+
+    reason: str = ""
+
+
+FriMockAction = Literal["start", "stop", "close", "open"]
+
+
+class FriMockControl(Message, kw_only=True):
+    """fri-mock only, on ``<ns>/<robot>/fri_mock/control`` (put, or confirming get): ``start`` commanding (from
+    MONITORING_READY), ``stop`` it (back to MONITORING_READY), ``close`` the session (IDLE), ``open`` it again."""
+
+    action: FriMockAction
+
+
+class FriMockStatus(Message, kw_only=True):
+    """fri-mock only, every 0.25 s on ``<ns>/<robot>/fri_mock/status``: the emulated controller's view."""
+
+    session_state: FriSessionState
+    quality: FriQuality
+    command_mode: str
+    send_period_s: float
+    window_cycles: int
+    """Cycles in the quality window (at most ``[fri_mock] quality_window``)."""
+    on_time: int
+    late: int
+    missing: int
+    invalid: int
+    latency_median_us: float
+    latency_p99_us: float
+    """Over the window: from the send of each monitoring message to the arrival of its valid reply."""
+    cycles: int
+    schedule_overruns: int
+    """Sends that started more than half a period after their deadline (the emulator's own lateness)."""
+    last_invalid_reason: str = ""
+
+
 MESSAGE_TYPES: tuple[type[Message], ...] = (
     RobotState,
     JointTorqueCommand,
@@ -357,4 +454,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     TrajectoryStatus,
     FtWrench,
     FtZero,
+    FriResume,
+    FriMockControl,
+    FriMockStatus,
 )

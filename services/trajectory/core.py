@@ -107,7 +107,8 @@ class TrajectoryGenerator:
         self._overlay_id = ""
         self._overlay_start = 0
         self._overlay_state = "off"
-        self._last_status: TrajectoryStatus | None = None
+        self._last_goal: tuple[str, str] = ("", "")
+        """The goal that ended last and its final state, reported in every status."""
         self._terminal: TrajectoryStatus | None = None
         self._q_measured: np.ndarray | None = None
         self._dt = 0.001
@@ -319,9 +320,10 @@ class TrajectoryGenerator:
         measured_p = np.asarray(state.pose_tool_base.position_m)
         measured_q = np.asarray(state.pose_tool_base.quat_wxyz)
         overlay = {"overlay_id": self._overlay_id if self._overlay is not None else "", "overlay_state": self._overlay_state}
+        last = {"last_goal_id": self._last_goal[0], "last_goal_state": self._last_goal[1]}
         if a is None:
             return TrajectoryStatus(goal_id="", state="idle", reference_base=reference.pose_base,
-                                    twist_base=reference.twist_base, **overlay, **header)
+                                    twist_base=reference.twist_base, **overlay, **header, **last)
         plan, goal = a.plan, a.goal
         elapsed = (state.seq - a.start_seq) * self._dt
         offset = target_position - base.position_m  # the overlay's share of the reference
@@ -349,8 +351,10 @@ class TrajectoryGenerator:
             progress_time=float(min(elapsed / plan.duration_s, 1.0)) if plan.duration_s > 0 else 1.0,
             progress_path=float(min(max(path, 0.0), 1.0)), error_position_m=err_p, error_rotation_rad=err_r,
             reference_base=reference.pose_base, twist_base=reference.twist_base, warnings=goal.warnings,
-            **overlay, **header)
+            **overlay, **header, **last)
         if a.state in TERMINAL:
+            self._last_goal = (goal.goal_id, a.state)
+            status.last_goal_id, status.last_goal_state = self._last_goal
             events.append(self._event("info" if a.state in ("done", "cancelled") else "warning", f"goal_{a.state}",
                                       f"goal {goal.goal_id}: {a.state}" + (f" ({a.reason})" if a.reason else "")))
             self._active = None
@@ -365,8 +369,9 @@ class TrajectoryGenerator:
         # Rest where the plan ended; the controller keeps that reference.
         self._ref = Sample(end.position_m, end.quat_wxyz, np.zeros(6), np.zeros(6), 0.0, 0.0)
         if state == "preempted":
+            self._last_goal = (a.goal.goal_id, state)
             self._terminal = TrajectoryStatus(goal_id=a.goal.goal_id, state=state, reason=reason, seq=self._seq,
-                                              source=SOURCE)
+                                              source=SOURCE, last_goal_id=a.goal.goal_id, last_goal_state=state)
             self._active = None
 
     def reject_status(self, goal_id: str, reason: str, seq: int) -> TrajectoryStatus:
@@ -374,7 +379,8 @@ class TrajectoryGenerator:
         return TrajectoryStatus(goal_id=goal_id, state="rejected", reason=reason, seq=seq, source=SOURCE)
 
     def _idle_status(self, state: RobotState) -> TrajectoryStatus:
-        return TrajectoryStatus(goal_id="", state="idle", seq=state.seq, stamp_ns=state.stamp_ns, source=SOURCE)
+        return TrajectoryStatus(goal_id="", state="idle", seq=state.seq, stamp_ns=state.stamp_ns, source=SOURCE,
+                                last_goal_id=self._last_goal[0], last_goal_state=self._last_goal[1])
 
     def _event(self, level: str, code: str, message: str) -> Event:
         return Event(level=level, code=code, message=message, key="trajectory", seq=max(self._seq, 0), source=SOURCE)
