@@ -36,15 +36,17 @@ class Stack:
         self._logs: list = []
         self.env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1"}
 
-    def start(self, service: str, *args: str) -> subprocess.Popen:
+    def start(self, service: str, *args: str, name: str | None = None) -> subprocess.Popen:
+        """Start ``python -m services.<service>``; ``name`` tells two instances of one service apart."""
         if service == "router":
             cmd = [sys.executable, "-m", "services.router", "--listen", self.endpoint]
         else:
             cmd = [sys.executable, "-m", f"services.{service}", "--config", str(self.config_path), *args]
-        log = open(self.tmp / f"{service}.log", "wb")  # noqa: SIM115 - closed with the process
+        name = name or service
+        log = open(self.tmp / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
         self._logs.append(log)
         proc = subprocess.Popen(cmd, cwd=ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT)
-        self.procs[service] = proc
+        self.procs[name] = proc
         if service == "router":
             self._wait_port()
         return proc
