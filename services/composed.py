@@ -9,7 +9,7 @@ from __future__ import annotations
 import threading
 
 from common.bus import Bus, LocalBus
-from common.codec import decode
+from common.codec import InvalidMessage, decode
 from common.config import StackConfig
 from common.keys import Keys
 from common.messages import ControllerStatus, Event, JointTorqueCommand, RobotState, SimTruth, TrajectoryStatus
@@ -36,8 +36,12 @@ class Recorder:
         message_type = self.TYPES[topic]
 
         def on(key: str, payload: bytes) -> None:
+            try:
+                item = payload if self.raw else decode(payload, message_type)
+            except InvalidMessage as exc:
+                item = {"invalid": str(exc), "payload": payload}  # kept, so a test sees what arrived
             with self._lock:
-                self.messages[topic].append(payload if self.raw else decode(payload, message_type))
+                self.messages[topic].append(item)
 
         return on
 
