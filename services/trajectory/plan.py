@@ -107,6 +107,7 @@ class CartesianPlan:
         self.q_goal = quat_normalize(quat_multiply(quat_exp(rot), self.q0))  # the same orientation, sign of the path
         self.T = _frame(_direction(delta, v0, _EPS_M), v0, a0, _EPS_M)
         self.R = _frame(_direction(rot, w0, _EPS_RAD), w0, dw0, _EPS_RAD)
+        self._T, self._R = np.array(self.T), np.array(self.R)
         self._plan(v0, w0, a0, dw0)
 
     @classmethod
@@ -195,8 +196,13 @@ class CartesianPlan:
             st = np.array([p.sample(t_s) for p in self._profiles_t])
             sr = np.array([p.sample(t_s) for p in self._profiles_r])
             xt, vt, at, xr, vr, ar = st[:, 0], st[:, 1], st[:, 2], sr[:, 0], sr[:, 1], sr[:, 2]
-        T, R = np.array(self.T), np.array(self.R)  # rows: basis vectors
+        T, R = self._T, self._R  # rows: basis vectors
         position = self.p0 + xt @ T
+        if not (xr[1] or xr[2] or vr[1] or vr[2] or ar[1] or ar[2]):
+            # No cross rotation (the usual case, from rest): q = exp(n theta) q0 about the fixed axis n.
+            n = R[0]
+            quat = quat_normalize(quat_multiply(quat_exp(n * xr[0]), self.q0))
+            return Sample(position, quat, np.r_[vt @ T, n * vr[0]], np.r_[at @ T, n * ar[0]], float(xt[0]), float(xr[0]))
         rho = xr[1:] @ R[1:]
         n = R[0]
         q_cross = quat_exp(rho)
