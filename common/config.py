@@ -74,6 +74,109 @@ class GatewayConfig(Section, kw_only=True):
     lockstep_participants: list[str] = msgspec.field(default_factory=list)
     """Services besides the controller whose ``clock/ack`` the lockstep gateway waits for every step."""
     lockstep_stall_warning_s: Positive = 2.0
+    backend: Literal["sim", "fri"] = "sim"
+    """``sim``: the MuJoCo robot in this process; ``fri``: a real robot (or fri-mock) over KUKA FRI, see ``[fri]``."""
+
+
+FriVersion = Literal["1.11", "1.14", "1.15", "1.16", "2.5", "2.7"]
+
+
+def _torque_limits() -> list[float]:
+    from common.robot_model import TORQUE_LIMIT_NM  # imported late: robot_model imports this module
+
+    return [float(x) for x in TORQUE_LIMIT_NM]
+
+
+class FriConfig(Section, kw_only=True):
+    """The FRI gateway (``[gateway] backend = "fri"``): UDP towards the robot controller, and its safety rules.
+
+    Every period the robot sends a monitoring message; the gateway answers at once with the newest controller
+    torque (normally computed from the previous state) and a joint position that follows the measured one.
+    """
+
+    bind_address: str = "0.0.0.0"
+    """Local address to bind (the SDK binds all interfaces); tests use 127.0.0.1."""
+    port: Annotated[int, Meta(ge=1, le=65535)] = 30200
+    controller_address: str = ""
+    """Accept datagrams only from this host (the robot controller, e.g. 192.170.10.2); empty: from any host."""
+    version: FriVersion = "1.15"
+    """FRI version of the robot controller: chooses which optional fields are sent."""
+    stale_timeout_s: Annotated[float, Meta(gt=0.0, le=1.0)] = 0.02
+    """A controller command older than this (robot time) is not applied: zero overlay, position follows the measurement."""
+    start_guard_s: Annotated[float, Meta(ge=0.0, le=10.0)] = 0.25
+    """Zero overlay for this long after each entry into COMMANDING_ACTIVE."""
+    torque_ramp_s: Annotated[float, Meta(ge=0.0, le=10.0)] = 0.1
+    """After every hold the controller's torque is faded in linearly over this time."""
+    hold_on_reentry: bool = True
+    """After the session re-enters COMMANDING_ACTIVE, hold (zero overlay) until resumed on ``gateway/resume``."""
+    torque_limit_nm: JointVec = msgspec.field(default_factory=_torque_limits)
+    """Overlay torques are clamped to +-this per joint before sending [N m]."""
+    velocity_limit_fraction: Annotated[float, Meta(gt=0.0, le=1.0)] = 0.8
+    """A measured joint speed above this share of the joint's maximum velocity trips a hold until resumed."""
+    position_step_fraction: Annotated[float, Meta(gt=0.0, le=1.0)] = 1.0
+    """The sent joint position moves at most this share of vmax * dt per reply (dt = send period x multiplier)."""
+    velocity_filter_s: Annotated[float, Meta(ge=0.0, le=1.0)] = 0.003
+    """Time constant of the low-pass on the finite-difference joint velocity [s]."""
+    external_torque_sign: Literal[-1, 1] = -1
+    """``tau_external_nm = sign * externalTorque``. KUKA defines externalTorque as measured torque minus the robot's
+    own dynamics, the negative of what the environment applies in the stack's convention (an inference: check it
+    on the robot with a known push)."""
+    default_send_period_ms: Annotated[int, Meta(ge=1, le=100)] = 1
+    """Used while the robot's messages carry no ``sendPeriod``."""
+    silence_warning_s: Annotated[float, Meta(gt=0.0)] = 1.0
+    """Warn when no monitoring message arrived for this long while a session was open."""
+    event_interval_s: Annotated[float, Meta(ge=0.0)] = 1.0
+    """A repeating warning (clamps, rejected datagrams) is sent at most this often, with a count of the rest."""
+    spin_us: Annotated[float, Meta(ge=0.0, le=1000.0)] = 0.0
+    """Poll the socket for this long before blocking (an idle vCPU wakes slowly here); 0: block at once."""
+
+
+class FriMockConfig(Section, kw_only=True):
+    """fri-mock: an emulator of the robot controller's side of FRI, MuJoCo behind it (plant settings from ``[gateway]``).
+
+    Session: MONITORING_WAIT until the quality window is full and quality is GOOD or better, MONITORING_READY,
+    then COMMANDING_WAIT on request (``fri_mock/control``, or ``auto_start_s``), COMMANDING_ACTIVE after
+    ``commanding_wait_s``. Late, missing or invalid replies lower quality and end commanding.
+    """
+
+    gateway_address: str = "127.0.0.1"
+    gateway_port: Annotated[int, Meta(ge=1, le=65535)] = 30200
+    bind_address: str = "127.0.0.1"
+    bind_port: Annotated[int, Meta(ge=0, le=65535)] = 0
+    """0: an ephemeral port (the gateway answers to the sender's address)."""
+    version: FriVersion = "1.15"
+    send_period_ms: Annotated[int, Meta(ge=1, le=100)] = 2
+    command_mode: Literal["torque", "joint_position", "wrench", "none"] = "torque"
+    """The client command mode the emulated robot application uses."""
+    joint_stiffness_nm_rad: Annotated[float, Meta(ge=0.0, le=5000.0)] = 0.0
+    """Torque mode: the robot's joint impedance around the commanded position (zero, as in torque-overlay practice)."""
+    joint_damping_nm_s_rad: Annotated[float, Meta(ge=0.0, le=100.0)] = 0.0
+    hold_frequency_hz: Annotated[float, Meta(gt=0.0, le=50.0)] = 10.0
+    """Outside commanding the robot holds its position (critically damped joint servo at this bandwidth)."""
+    quality_window: Annotated[int, Meta(ge=5, le=10000)] = 100
+    """Cycles over which the reply timing is rated."""
+    on_time_fraction: Annotated[float, Meta(gt=0.0, le=1.0)] = 0.5
+    """A reply arriving within this share of the send period is on time, later (before the next send) late."""
+    excellent_late_fraction: Annotated[float, Meta(ge=0.0, le=1.0)] = 0.02
+    fair_late_fraction: Annotated[float, Meta(ge=0.0, le=1.0)] = 0.2
+    fair_missing_fraction: Annotated[float, Meta(ge=0.0, le=1.0)] = 0.05
+    poor_missing_fraction: Annotated[float, Meta(ge=0.0, le=1.0)] = 0.2
+    poor_consecutive_missing: Annotated[int, Meta(ge=1, le=10000)] = 5
+    auto_start_s: Annotated[float, Meta(ge=0.0)] | None = 0.5
+    """Seconds in MONITORING_READY before commanding starts by itself; None: only on request."""
+    auto_reenter: bool = False
+    """Also start commanding again by itself after an abort (else only the first time)."""
+    commanding_wait_s: Annotated[float, Meta(ge=0.0, le=10.0)] = 0.1
+    max_axis_delta_rad: Annotated[float, Meta(gt=0.0, le=1.0)] = 0.1
+    """A commanded joint position further than this from the measured one ends commanding ("illegal axis delta")."""
+    position_step_tolerance: Annotated[float, Meta(ge=0.0, le=10.0)] = 0.2
+    """Commanded steps may exceed vmax * dt by this share before commanding ends."""
+    mirror_tolerance_rad: Annotated[float, Meta(ge=0.0, le=0.1)] = 1e-6
+    """COMMANDING_WAIT: the reply's joint position must equal the IPO position within this."""
+    external_torque_sign: Literal[-1, 1] = -1
+    """externalTorque sent = sign * (what the environment applies, stack convention); see ``[fri]``."""
+    publish_truth: bool = True
+    """Publish ``sim/truth`` every cycle (as the sim gateway does)."""
 
 
 class ControllerParams(Section, kw_only=True):
@@ -224,6 +327,8 @@ class StackConfig(Section, kw_only=True):
     trajectory: TrajectoryParams = msgspec.field(default_factory=TrajectoryParams)
     ft: FtParams = msgspec.field(default_factory=FtParams)
     recorder: RecorderParams = msgspec.field(default_factory=RecorderParams)
+    fri: FriConfig = msgspec.field(default_factory=FriConfig)
+    fri_mock: FriMockConfig = msgspec.field(default_factory=FriMockConfig)
 
     def __post_init__(self) -> None:
         try:

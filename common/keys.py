@@ -100,6 +100,18 @@ class Keys:
         return self.key("ft", "zero")
 
     @property
+    def gateway_resume(self) -> str:
+        return self.key("gateway", "resume")
+
+    @property
+    def fri_mock_control(self) -> str:
+        return self.key("fri_mock", "control")
+
+    @property
+    def fri_mock_status(self) -> str:
+        return self.key("fri_mock", "status")
+
+    @property
     def events(self) -> str:
         return f"{self.prefix}/events"
 

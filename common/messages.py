@@ -433,7 +433,7 @@ class FriMockStatus(Message, kw_only=True):
     """Over the window: from the send of each monitoring message to the arrival of its valid reply."""
     cycles: int
     schedule_overruns: int
-    """Sends that started more than half a period after their deadline (the emulator's own lateness)."""
+    """Send deadlines skipped because the emulator itself fell behind (those cycles are not rated)."""
     last_invalid_reason: str = ""
 
 

@@ -9,6 +9,9 @@ from common.messages import (
     ControllerConfig,
     ControllerStatus,
     Event,
+    FriMockControl,
+    FriMockStatus,
+    FriResume,
     FtWrench,
     FtZero,
     JointTorqueCommand,
@@ -41,6 +44,9 @@ KEY_TYPES: dict[str, type[Message]] = {
     "trajectory/status": TrajectoryStatus,
     "ft/wrench": FtWrench,
     "ft/zero": FtZero,
+    "gateway/resume": FriResume,
+    "fri_mock/control": FriMockControl,
+    "fri_mock/status": FriMockStatus,
     "events": Event,
 }
 

@@ -1,4 +1,5 @@
-"""``python -m services.gateway``: the simulated robot (MuJoCo) on the bus."""
+"""``python -m services.gateway``: the robot on the bus; ``[gateway] backend`` picks the simulated robot
+(MuJoCo, ``sim``) or a real one over KUKA FRI (``fri``, also what fri-mock emulates)."""
 
 import sys
 
@@ -6,6 +7,10 @@ from services.runtime import run_service
 
 
 def _build(bus, config, args):
+    if config.gateway.backend == "fri":
+        from services.gateway.fri_node import FriGatewayNode
+
+        return FriGatewayNode(bus, config)
     from services.gateway.node import GatewayNode
 
     return GatewayNode(bus, config)

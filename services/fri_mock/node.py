@@ -1,0 +1,174 @@
+"""fri-mock's thin node: a UDP sender on an absolute schedule, a receiver, and the bus.
+
+Sends one monitoring message every send period to ``[fri_mock] gateway_address:gateway_port`` from its own
+socket (bound to ``bind_address:bind_port``) and takes the replies on the same socket. On the bus it takes
+``sim/perturb`` (push the simulated arm, as with the sim gateway) and ``fri_mock/control`` (start, stop,
+close, open; put or confirming get), and publishes ``sim/truth`` every cycle, ``fri_mock/status`` every
+0.25 s and its events. Ready when its liveliness token ``@alive/fri_mock`` appears.
+"""
+
+from __future__ import annotations
+
+import gc
+import socket
+import threading
+import time
+
+from common.bus import Bus
+from common.codec import InvalidMessage, decode, encode
+from common.config import StackConfig
+from common.events import EventSink
+from common.keys import Keys
+from common.messages import FriMockControl, Perturbation
+from services.fri_mock.core import SOURCE, MockController
+from services.gateway.sim_core import PerturbationRejected
+
+STATUS_INTERVAL_NS = 250_000_000
+
+
+class FriMockNode:
+    def __init__(self, bus: Bus, config: StackConfig) -> None:
+        self.config = config
+        self.cfg = config.fri_mock
+        self.keys = Keys(config.ns, config.robot)
+        self.core = MockController(config, epoch_ns=time.time_ns())
+        self.events = EventSink(bus, self.keys, SOURCE)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._target = (self.cfg.gateway_address, self.cfg.gateway_port)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind((self.cfg.bind_address, self.cfg.bind_port))
+        except OSError as exc:
+            self.sock.close()
+            raise ValueError(f"cannot bind UDP {self.cfg.bind_address}:{self.cfg.bind_port}: {exc.strerror or exc}") from None
+        self.sock.settimeout(0.2)
+        self._put_truth = bus.publisher(self.keys.sim_truth, control=True)
+        self._put_status = bus.publisher(self.keys.fri_mock_status)
+        bus.subscribe(self.keys.perturb, self._on_perturb)
+        bus.subscribe(self.keys.fri_mock_control, self._on_control)
+        bus.queryable(self.keys.fri_mock_control, self._on_control_query)
+        bus.queryable(self.keys.key("fri_mock", "config"), lambda k, p: encode(self.cfg))
+        bus.declare_token(self.keys.alive(SOURCE))
+
+    # -- bus inputs -------------------------------------------------------------------------------------
+
+    def _on_perturb(self, key: str, payload: bytes) -> None:
+        try:
+            perturbation = decode(payload, Perturbation)
+            with self._lock:
+                warnings = self.core.submit_perturbation(perturbation)
+        except (InvalidMessage, PerturbationRejected) as exc:
+            self.events.emit("error", "rejected", f"{exc}; nothing was applied", key=key)
+            return
+        for warning in warnings:
+            self.events.emit("warning", "saturated", warning, key=key)
+
+    def _control(self, key: str, payload: bytes) -> tuple[bool, str]:
+        try:
+            control = decode(payload, FriMockControl)
+        except InvalidMessage as exc:
+            reason = f"{exc}; nothing was done"
+            self.events.emit("error", "rejected", reason, key=key)
+            return False, reason
+        with self._lock:
+            ok, reason = self.core.request(control.action)
+            events = self.core.drain_events()
+        for event in events:
+            self.events.publish(event)
+        return ok, reason
+
+    def _on_control(self, key: str, payload: bytes) -> None:
+        self._control(key, payload)
+
+    def _on_control_query(self, key: str, payload: bytes | None) -> bytes:
+        if not payload:
+            with self._lock:
+                return encode(self.core.status())
+        ok, reason = self._control(key, payload)
+        if not ok:
+            raise ValueError(reason)
+        return encode({"accepted": True, "message": reason})
+
+    # -- UDP --------------------------------------------------------------------------------------------
+
+    def _send_loop(self) -> None:
+        period = self.core.period_ns
+        start = time.perf_counter_ns()
+        next_status = start
+        k = 0
+        while not self._stop.is_set():
+            with self._lock:
+                payload = self.core.tick(time.perf_counter_ns())
+                self.core.mark_sent(time.perf_counter_ns())
+            try:
+                self.sock.sendto(payload, self._target)
+            except OSError:
+                pass  # nobody listens yet (ICMP unreachable): the robot keeps sending regardless
+            with self._lock:
+                events = self.core.drain_events()
+                truth = self.core.sim.truth() if self.cfg.publish_truth else None
+                status = None
+                if time.perf_counter_ns() >= next_status:
+                    status = self.core.status()
+                    next_status += STATUS_INTERVAL_NS
+            if truth is not None:
+                self._put_truth(encode(truth))
+            if status is not None:
+                self._put_status(encode(status))
+            for event in events:
+                self.events.publish(event)
+            k += 1
+            now = time.perf_counter_ns()
+            if now > start + k * period - period // 2:
+                # This process fell behind (the machine stalled it). A real controller never sends a burst to
+                # catch up, and a burst would leave the client no time to answer: skip to a deadline at least
+                # half a period ahead. The skipped cycles are the emulator's fault and are not rated.
+                behind = -(-(now - start + period // 2) // period)
+                with self._lock:
+                    self.core.overruns += behind - k
+                k = behind
+            _sleep_until(start + k * period)
+
+    def _recv_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(4096)
+            except TimeoutError:
+                continue
+            except OSError:
+                if self._stop.is_set():
+                    return
+                continue  # ICMP port unreachable from an earlier send surfaces here on Linux
+            now = time.perf_counter_ns()
+            with self._lock:
+                self.core.on_datagram(data, now)
+                events = self.core.drain_events()
+            for event in events:
+                self.events.publish(event)
+
+    # -- lifecycle --------------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        gc.collect()
+        gc.freeze()  # what exists now (models, modules) is never scanned again: shorter collection pauses
+        for target, name in ((self._recv_loop, "fri-mock-recv"), (self._send_loop, "fri-mock-send")):
+            thread = threading.Thread(target=target, name=name, daemon=True)
+            self._threads.append(thread)
+            thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(timeout=2.0)
+        self.sock.close()
+
+
+def _sleep_until(deadline_ns: int) -> None:
+    """Sleep most of the way, then spin the last 200 us: an idle vCPU takes long to wake here."""
+    remaining = deadline_ns - time.perf_counter_ns()
+    if remaining > 300_000:
+        time.sleep((remaining - 200_000) * 1e-9)
+    while time.perf_counter_ns() < deadline_ns:
+        pass

@@ -1,0 +1,214 @@
+"""The FRI gateway's thin node: one UDP socket towards the robot controller, the bus towards the stack.
+
+One thread owns the socket. For every monitoring datagram it asks the core for the reply and sends it at
+once, before anything else, so the reply never waits for the bus; then it publishes the robot state and the
+events. The controller's commands arrive on zenoh's thread and only replace the newest command kept in the
+core. Arrival times are the kernel's receive timestamps (SO_TIMESTAMPNS), so the reply latency in
+``RobotState.fri.reply_latency_us`` includes waking this thread.
+
+Inputs: ``robot/command`` (the controller), ``gateway/resume`` (put, or a confirming get that answers
+``{"accepted": ..., "message": ...}`` or an error). Outputs: ``robot/state``, ``events``; gets on
+``gateway/config`` answer the ``[fri]`` section. Ready when the liveliness token ``@alive/gateway`` appears.
+"""
+
+from __future__ import annotations
+
+import gc
+import select
+import socket
+import struct
+import threading
+import time
+
+from common.bus import Bus
+from common.codec import InvalidMessage, decode, encode
+from common.config import StackConfig
+from common.events import EventSink
+from common.keys import Keys
+from common.messages import FriResume, JointTorqueCommand
+from services.gateway.fri_core import SOURCE, FriGatewayCore, PinocchioKinematics
+
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_ANCILLARY = socket.CMSG_SPACE(16)
+
+
+class FriGatewayNode:
+    def __init__(self, bus: Bus, config: StackConfig) -> None:
+        self.config = config
+        self.cfg = config.fri
+        self.keys = Keys(config.ns, config.robot)
+        self.core = FriGatewayCore(config.fri, PinocchioKinematics(config.tool))
+        self.events = EventSink(bus, self.keys, SOURCE)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._allowed = self._resolve(self.cfg.controller_address) if self.cfg.controller_address else None
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            self._kernel_stamps = True
+        except OSError:
+            self._kernel_stamps = False
+        try:
+            self.sock.bind((self.cfg.bind_address, self.cfg.port))
+        except OSError as exc:
+            self.sock.close()
+            raise ValueError(f"cannot bind the FRI port {self.cfg.bind_address}:{self.cfg.port}: {exc.strerror or exc} "
+                             "(another gateway running? set [fri] port / bind_address)") from None
+        self.sock.setblocking(False)
+        self._poll = select.poll()
+        self._poll.register(self.sock, select.POLLIN)
+        self._pending: tuple[bytes, tuple, int] | None = None
+        self._put_state = bus.publisher(self.keys.state, control=True)
+        bus.subscribe(self.keys.command, self._on_command)
+        bus.subscribe(self.keys.gateway_resume, self._on_resume)
+        bus.queryable(self.keys.gateway_resume, self._on_resume_query)
+        bus.queryable(self.keys.key("gateway", "config"), lambda k, p: encode(self.cfg))
+        bus.declare_token(self.keys.alive(SOURCE))
+
+    @staticmethod
+    def _resolve(host: str) -> str:
+        try:
+            return socket.gethostbyname(host)
+        except OSError as exc:
+            raise ValueError(f"[fri] controller_address {host!r} does not resolve: {exc}") from None
+
+    # -- bus inputs -------------------------------------------------------------------------------------
+
+    def _publish_events(self) -> None:
+        with self._lock:
+            events = self.core.drain_events()
+        for event in events:
+            self.events.publish(event)
+
+    def _on_command(self, key: str, payload: bytes) -> None:
+        try:
+            command = decode(payload, JointTorqueCommand)
+        except InvalidMessage as exc:
+            self.events.emit("error", "rejected", f"{exc}; command ignored", key=key)
+            return
+        with self._lock:
+            self.core.submit_command(command, key)
+
+    def _resume(self, key: str, payload: bytes | None) -> tuple[bool, str]:
+        try:
+            request = decode(payload, FriResume) if payload else FriResume()
+        except InvalidMessage as exc:
+            reason = f"{exc}; nothing was resumed"
+            self.events.emit("error", "rejected", reason, key=key)
+            return False, reason
+        with self._lock:
+            result = self.core.resume(request, key)
+        self._publish_events()
+        return result
+
+    def _on_resume(self, key: str, payload: bytes) -> None:
+        self._resume(key, payload)
+
+    def _on_resume_query(self, key: str, payload: bytes | None) -> bytes:
+        ok, message = self._resume(key, payload)
+        if not ok:
+            raise ValueError(message)
+        return encode({"accepted": True, "message": message})
+
+    # -- UDP --------------------------------------------------------------------------------------------
+
+    def _receive(self) -> tuple[bytes, tuple, int] | None:
+        """One datagram, its sender and its arrival time (time.time_ns() clock); None after 0.2 s without one."""
+        spin_ns = int(self.cfg.spin_us * 1000)
+        end = time.perf_counter_ns() + spin_ns
+        while True:
+            try:
+                data, anc, _, addr = self.sock.recvmsg(4096, _ANCILLARY)
+                return data, addr, self._stamp(anc)
+            except (BlockingIOError, InterruptedError):
+                pass
+            if spin_ns and time.perf_counter_ns() < end:
+                continue
+            if not self._poll.poll(200):
+                return None
+
+    def _newest(self, got: tuple[bytes, tuple, int]) -> tuple[tuple[bytes, tuple, int], int]:
+        """After a stall several datagrams wait: answering old ones only delays the newest, so keep the newest
+        of those from the same sender and count the others."""
+        dropped = 0
+        while True:
+            try:
+                data, anc, _, addr = self.sock.recvmsg(4096, _ANCILLARY)
+            except (BlockingIOError, InterruptedError):
+                return got, dropped
+            if addr == got[1]:
+                dropped += 1
+                got = (data, addr, self._stamp(anc))
+            else:
+                self._pending = (data, addr, self._stamp(anc))  # another sender: handled next
+                return got, dropped
+
+    def _stamp(self, ancillary) -> int:
+        for level, kind, raw in ancillary:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= 16:
+                sec, nsec = struct.unpack("qq", raw[:16])
+                return sec * 1_000_000_000 + nsec
+        return time.time_ns()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._cycle()
+            except Exception as exc:  # noqa: BLE001 - the loop must survive anything one datagram causes
+                if self._stop.is_set():
+                    return
+                self.events.emit("error", "fri_internal_error", f"{type(exc).__name__}: {exc}; datagram skipped")
+
+    def _cycle(self) -> None:
+        core = self.core
+        got, self._pending = self._pending, None
+        if got is None:
+            got = self._receive()
+        now = time.monotonic_ns()
+        if got is None:
+            with self._lock:
+                core.on_silence(now)
+            self._publish_events()
+            return
+        got, dropped = self._newest(got)
+        data, addr, arrived_ns = got
+        if dropped:
+            with self._lock:
+                core.dropped += dropped
+                core._emit("warning", "fri_backlog", f"{dropped} queued monitoring message(s) dropped unanswered: the "
+                           "gateway fell behind and answers only the newest", now_ns=now)
+        if self._allowed is not None and addr[0] != self._allowed:
+            with self._lock:
+                core._emit("warning", "fri_foreign_datagram", f"datagram from {addr[0]}:{addr[1]} ignored: only the "
+                           f"controller at {self._allowed} is accepted", now_ns=now)
+            self._publish_events()
+            return
+        with self._lock:
+            reply = core.on_datagram(data, now, dropped)
+            if reply is not None:
+                try:
+                    self.sock.sendto(reply, addr)
+                except OSError as exc:
+                    core._emit("error", "fri_send_failed", f"reply to {addr[0]}:{addr[1]} not sent: {exc}", now_ns=now)
+            core.latency_us = (time.time_ns() - arrived_ns) * 1e-3 if reply is not None else 0.0
+            state = core.state() if core.accepted else None
+            events = core.drain_events()
+        if state is not None:
+            self._put_state(encode(state))
+        for event in events:
+            self.events.publish(event)
+
+    # -- lifecycle --------------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        gc.collect()
+        gc.freeze()  # what exists now (models, modules) is never scanned again: shorter collection pauses
+        self._thread = threading.Thread(target=self._loop, name="fri-gateway", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self.sock.close()
