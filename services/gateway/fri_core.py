@@ -269,6 +269,8 @@ class FriGatewayCore:
         ipo = msg.ipo_data
         if ipo.HasField("joint_position"):
             ipo_q = wire.joint_values(ipo.joint_position, "ipo_data.joint_position")
+        if session in (COMMANDING_WAIT, COMMANDING_ACTIVE) and not ipo.HasField("command_mode"):
+            raise FriWireError(f"{wire.SESSION_STATES[session]} without ipo_data.command_mode: what to send is unknown")
         mode = ipo.command_mode if ipo.HasField("command_mode") else CMD_NONE
         if session == COMMANDING_WAIT and mode in (CMD_JOINT_POSITION, CMD_TORQUE, CMD_WRENCH) and ipo_q is None:
             raise FriWireError("COMMANDING_WAIT without ipo_data.joint_position: nothing to mirror")
