@@ -33,6 +33,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "services.impctl.cmd_up",
     "services.impctl.cmd_ft",
     "services.impctl.cmd_record",
+    "services.impctl.cmd_fri",
 )
 BODIES = ("tcp", "tool", *(f"link{i}" for i in range(1, 8)))
 
