@@ -102,7 +102,7 @@ def test_every_key_has_a_valid_schema_without_references_and_its_messages_valida
 def test_the_session_is_complete_with_inputs_seen_through_the_query_tap(session):
     messages = _read(session)
     seqs: dict[tuple[str, str], list[int]] = {}
-    for topic, via, log_time, publish_time, _, data in messages:
+    for topic, via, _, publish_time, _, data in messages:
         if not via:
             continue  # the derived Foxglove channels
         header = json.loads(data)

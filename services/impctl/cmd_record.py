@@ -212,6 +212,7 @@ def _record_here(args: argparse.Namespace) -> int:
     from services.recorder.node import RecorderNode
 
     config = _session_config(args)
+    sys.setswitchinterval(2e-4)  # as the recorder service: zenoh's threads never wait long for the GIL
     prefix = f"{config.ns}/{config.robot}"
     key_exprs = [e.replace("{prefix}", prefix) for e in args.key] if args.key else None
     stop = threading.Event()

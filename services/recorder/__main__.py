@@ -2,13 +2,19 @@
 
 Finalises the file on SIGINT and SIGTERM (or on a ``stop`` through ``impctl record stop`` with
 ``--exit-on-stop``); a file left by a killed recorder is rebuilt with ``impctl recover``.
+
+Runs as every service does (``services.runtime``: the same options, config and one-line errors), with
+two differences: its zenoh mode can be chosen apart from the session's (``--bus-mode``), and the GIL is
+handed over every 0.2 ms, so the threads that take samples from zenoh never wait long behind the writer.
 """
 
+import logging
 import os
 import signal
 import sys
+import threading
 
-from services.runtime import run_service
+from services.runtime import parse_args, session_config
 
 
 def _extra(parser):
@@ -21,9 +27,11 @@ def _extra(parser):
     parser.add_argument("--split-duration", type=float, metavar="S", help="start a new file after S seconds")
     parser.add_argument("--paused", action="store_true", help="wait for `impctl record start` before recording")
     parser.add_argument("--exit-on-stop", action="store_true", help="exit after `impctl record stop`")
+    parser.add_argument("--bus-mode", choices=["client", "peer"], default=None,
+                        help="zenoh mode of the recorder's session (default: [bus] mode)")
 
 
-def _build(bus, config, args):
+def _build(bus, config, args, stop: threading.Event):
     import msgspec
 
     from services.recorder.node import RecorderNode
@@ -39,12 +47,45 @@ def _build(bus, config, args):
     key_exprs = None
     if args.key:
         key_exprs = [e.replace("{prefix}", f"{config.ns}/{config.robot}") for e in args.key]
-    node = RecorderNode(bus, config, directory=args.out, session_id=args.session_id, config_file=args.config,
+    return RecorderNode(bus, config, directory=args.out, session_id=args.session_id, config_file=args.config,
                         key_exprs=key_exprs, prefix=args.prefix, record=not args.paused,
-                        on_stop_request=(lambda: os.kill(os.getpid(), signal.SIGTERM)) if args.exit_on_stop else None)
-    print(f"recorder: recording {', '.join(node.core.key_exprs)} into {node.core.directory}/", flush=True)
-    return node
+                        on_stop_request=stop.set if args.exit_on_stop else None)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from common.bus import BusError, ZenohBus
+    from common.config import ConfigError
+
+    args = parse_args("recorder", argv, _extra)
+    logging.basicConfig(level=args.log_level.upper(), format="recorder %(levelname)s %(message)s")
+    # Hand the GIL over every 0.2 ms (not 5 ms): the pump threads stamp arrivals without waiting long.
+    sys.setswitchinterval(2e-4)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    bus = node = None
+    try:
+        config = session_config(args)
+        bus = ZenohBus(config.bus, mode=args.bus_mode)
+        mode = args.bus_mode or config.bus.mode
+        node = _build(bus, config, args, stop)
+        node.start()
+        print(f"recorder: recording {', '.join(node.core.key_exprs)} into {node.core.directory}/ "
+              f"as {config.ns}/{config.robot} ({mode})", flush=True)
+        stop.wait()
+        node.stop()
+        node = None
+        return 0
+    except (ConfigError, BusError, ValueError) as exc:
+        print(f"recorder: {exc}", file=sys.stderr, flush=True)
+        return 2
+    finally:
+        if node is not None:  # an error after the start: still finish the file
+            node.stop("failed")
+        if bus is not None:
+            bus.close()
 
 
 if __name__ == "__main__":
-    sys.exit(run_service("recorder", _build, extra=_extra))
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    sys.exit(main())

@@ -28,6 +28,8 @@ from services.recorder.taps import tap_queries
 from services.recorder.writer import SessionRecorder
 
 SOURCE = "recorder"
+FIFO_CAPACITY = 1 << 17
+"""Samples zenoh holds for the writer (about 25 s of a full-speed lockstep session) before it pushes back."""
 ACTIONS = ("start", "stop", "split", "status")
 GAP_EVENT_PERIOD_S = 1.0
 log = logging.getLogger("recorder")
@@ -51,8 +53,19 @@ class RecorderNode:
         self._thread: threading.Thread | None = None
         self._gap_reports: dict[str, tuple[float, int]] = {}
         self._failed: str | None = None
+        self._fifos: list = []
+        self._pumps: list[threading.Thread] = []
+        session = getattr(bus, "session", None)
         for expr in self.core.key_exprs:
-            bus.subscribe(expr, self._on_sample)
+            if threaded and session is not None:
+                import zenoh
+
+                # Samples wait in zenoh's own queue, so its receive threads never wait for the GIL (a Python
+                # callback there made senders drop telemetry on a busy machine); a pump thread stamps each
+                # with its arrival time as it takes it out (within the 0.2 ms GIL switch interval).
+                self._fifos.append(session.declare_subscriber(expr, zenoh.handlers.FifoChannel(FIFO_CAPACITY)))
+            else:
+                bus.subscribe(expr, self._on_sample)
         self._untaps = []
         if config.recorder.record_queries:
             for expr in self.core.key_exprs:
@@ -162,13 +175,30 @@ class RecorderNode:
         path = self.core.close(time.time_ns(), reason)
         self._closed_event(path, file)
 
+    def _pump(self, handler) -> None:
+        """Take samples out of zenoh's queue as they come, stamped with the time they arrive."""
+        append, clock = self._queue.append, time.time_ns
+        while True:
+            try:
+                sample = handler.recv()
+            except Exception:  # the subscriber was undeclared: the queue is closed
+                return
+            append((clock(), str(sample.key_expr), sample.payload.to_bytes(), "put"))
+
+    def _drain(self) -> list[tuple[int, str, bytes, str]]:
+        """What arrived since the last call, in arrival order."""
+        return [self._queue.popleft() for _ in range(len(self._queue))]
+
     def _run(self) -> None:
         while True:
             stopping = self._stop.is_set()
-            backlog = len(self._queue)
+            items = self._drain()
+            backlog = len(items)
             self.core.max_backlog = max(self.core.max_backlog, backlog)
-            for _ in range(backlog):
-                self._handle(*self._queue.popleft())
+            for i, item in enumerate(items):
+                self._handle(*item)
+                if i & 255 == 255:
+                    time.sleep(0)  # let zenoh's threads in between (see __main__: switch interval)
             while not self._commands.empty():
                 action, done, ready = self._commands.get()
                 try:
@@ -183,10 +213,18 @@ class RecorderNode:
                 rotated = None
             if rotated is not None:
                 self._opened(rotated)
-            if stopping and not self._queue:
+            if stopping and not backlog:
                 return
             if not backlog:
-                time.sleep(0.002)
+                time.sleep(0.001)
+
+    def _undeclare_fifos(self) -> None:
+        fifos, self._fifos = self._fifos, []
+        for fifo in fifos:
+            try:
+                fifo.undeclare()
+            except Exception:  # the session may be closing already
+                pass
 
     # -- lifecycle -----------------------------------------------------------------------------------
 
@@ -196,6 +234,10 @@ class RecorderNode:
         if self.threaded:
             self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
             self._thread.start()
+            for i, fifo in enumerate(self._fifos):
+                pump = threading.Thread(target=self._pump, args=(fifo.handler,), name=f"recorder-pump-{i}", daemon=True)
+                pump.start()
+                self._pumps.append(pump)
 
     def stop(self, reason: str = "signal") -> list[str]:
         """Stop taking messages, write what is queued, finish the file; returns every file written."""
@@ -205,9 +247,13 @@ class RecorderNode:
             except Exception:  # the session may be closing already
                 pass
         self._untaps.clear()
+        self._undeclare_fifos()  # what zenoh still holds is pumped out, then the pumps end
+        for pump in self._pumps:
+            pump.join(5.0)
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
         if not self._failed:
             self._close(reason)
         return [str(p) for p in self.core.paths]
+
