@@ -433,7 +433,7 @@ class FriMockStatus(Message, kw_only=True):
     """Over the window: from the send of each monitoring message to the arrival of its valid reply."""
     cycles: int
     schedule_overruns: int
-    """Send deadlines skipped because the emulator itself fell behind (those cycles are not rated)."""
+    """Send periods lost because the emulator itself stalled for more than 10 periods (it re-anchors its schedule)."""
     last_invalid_reason: str = ""
 
 

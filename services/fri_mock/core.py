@@ -203,6 +203,11 @@ class MockController:
 
     # -- replies --------------------------------------------------------------------------------------------
 
+    @property
+    def replied(self) -> bool:
+        """A reply (valid or not) to the message sent last has arrived."""
+        return self._reply is not None
+
     def mark_sent(self, now_ns: int) -> None:
         """The node is about to send message ``k``: its send time, for the reply's latency."""
         self._sent_ns[self.k] = now_ns

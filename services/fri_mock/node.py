@@ -97,11 +97,18 @@ class FriMockNode:
         period = self.core.period_ns
         start = time.perf_counter_ns()
         next_status = start
+        sent_ns = 0
         k = 0
         while not self._stop.is_set():
+            # A real controller is hard real time; this process is not. When it sent the last message late, the
+            # client still gets half a period to answer before the cycle is closed (else the emulator's own
+            # lateness would count against the client).
+            while not self.core.replied and time.perf_counter_ns() < sent_ns + period // 2:
+                time.sleep(0.0001)
             with self._lock:
                 payload = self.core.tick(time.perf_counter_ns())
-                self.core.mark_sent(time.perf_counter_ns())
+                sent_ns = time.perf_counter_ns()
+                self.core.mark_sent(sent_ns)
             try:
                 self.sock.sendto(payload, self._target)
             except OSError:
@@ -110,9 +117,9 @@ class FriMockNode:
                 events = self.core.drain_events()
                 truth = self.core.sim.truth() if self.cfg.publish_truth else None
                 status = None
-                if time.perf_counter_ns() >= next_status:
+                if sent_ns >= next_status:
                     status = self.core.status()
-                    next_status += STATUS_INTERVAL_NS
+                    next_status = sent_ns + STATUS_INTERVAL_NS
             if truth is not None:
                 self._put_truth(encode(truth))
             if status is not None:
@@ -121,14 +128,11 @@ class FriMockNode:
                 self.events.publish(event)
             k += 1
             now = time.perf_counter_ns()
-            if now > start + k * period - period // 2:
-                # This process fell behind (the machine stalled it). A real controller never sends a burst to
-                # catch up, and a burst would leave the client no time to answer: skip to a deadline at least
-                # half a period ahead. The skipped cycles are the emulator's fault and are not rated.
-                behind = -(-(now - start + period // 2) // period)
+            if now - (start + k * period) > 10 * period:
+                # Far behind (the machine stalled this process): re-anchor instead of sending a burst.
                 with self._lock:
-                    self.core.overruns += behind - k
-                k = behind
+                    self.core.overruns += (now - start) // period - k
+                start, k = now, 0
             _sleep_until(start + k * period)
 
     def _recv_loop(self) -> None:

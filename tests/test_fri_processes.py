@@ -1,0 +1,297 @@
+"""The FRI path as separate processes: router, FRI gateway, controller and fri-mock (the emulated KUKA controller)
+over UDP on loopback. The session walk, the foundation's hold and spring, bad datagrams, a killed controller,
+late replies and re-entry.
+
+Send periods: 2 ms for the walk, hold and spring, 4 ms behind the relay (its two extra Python hops would make
+replies late at 2 ms). The emulator's quality thresholds are relaxed (``ROBUST``) because this shared 2-core
+machine stalls processes for tens of milliseconds now and then; the rules themselves are tested exactly in
+test_fri_mock.py.
+"""
+
+from __future__ import annotations
+
+import collections
+import signal
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from common.bus import ZenohBus
+from common.codec import decode, encode
+from common.config import BusConfig
+from common.fri import fri_messages_pb2 as pb
+from common.fri.wire import COMMAND_MESSAGE_ID, MONITOR_MESSAGE_ID
+from common.keys import Keys
+from common.messages import Event, JointTorqueCommand, Perturbation, RobotState
+from tests.procs import Stack
+
+KEYS = Keys()
+ROBUST = {"poor_consecutive_missing": 100, "poor_missing_fraction": 0.6, "fair_missing_fraction": 0.4,
+          "fair_late_fraction": 0.6, "publish_truth": False}
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Watch:
+    """States, commands and events of the running stack, decoded lazily."""
+
+    def __init__(self, bus) -> None:
+        self.states: list[bytes] = []
+        self.commands: list[bytes] = []
+        self.events: list[bytes] = []
+        bus.subscribe(KEYS.state, lambda k, p: self.states.append(p))
+        bus.subscribe(KEYS.command, lambda k, p: self.commands.append(p))
+        bus.subscribe(KEYS.events, lambda k, p: self.events.append(p))
+
+    def state(self, i: int = -1) -> RobotState:
+        return decode(self.states[i], RobotState)
+
+    def since(self, n: int) -> list[RobotState]:
+        return [decode(p, RobotState) for p in self.states[n:]]
+
+    def event_list(self) -> list[Event]:
+        return [decode(p, Event) for p in list(self.events)]
+
+    def wait(self, predicate, timeout_s: float, what: str):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.states:
+                s = self.state()
+                if predicate(s):
+                    return s
+            time.sleep(0.02)
+        last = self.state().fri if self.states else None
+        raise AssertionError(f"{what} not within {timeout_s} s; last FRI status: {last}; "
+                             f"events: {[e.message for e in self.event_list()[-8:]]}")
+
+
+def start_fri_stack(tmp_path, period_ms: int, fri_mock: dict | None = None, gateway_port: int | None = None,
+                    mock_target: int | None = None):
+    """Router, FRI gateway and controller; fri-mock once both are alive (so their start-up does not load it).
+    fri-mock sends to ``mock_target`` (a relay) when given, else straight to the gateway's port."""
+    udp = gateway_port or free_udp_port()
+    config = {
+        "gateway": {"backend": "fri", "mode": "realtime"},
+        "fri": {"bind_address": "127.0.0.1", "port": udp},
+        "fri_mock": {"gateway_port": mock_target or udp, "send_period_ms": period_ms, **ROBUST, **(fri_mock or {})},
+    }
+    stack = Stack(tmp_path, config)
+    stack.start("router")
+    stack.start("gateway")
+    stack.start("controller")
+    bus = ZenohBus(BusConfig(endpoint=stack.endpoint), mode="client")
+    watch = Watch(bus)
+    deadline = time.monotonic() + 30
+    while len(bus.alive(KEYS.alive_all)) < 2 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert len(bus.alive(KEYS.alive_all)) == 2, stack.log("gateway") + stack.log("controller")
+    stack.start("fri_mock")
+    return stack, bus, watch, udp
+
+
+def _monitoring(counter: int) -> pb.MonitoringMessage:
+    m = pb.MonitoringMessage()
+    m.header.message_id, m.header.sequence_counter, m.header.reflected_sequence_counter = MONITOR_MESSAGE_ID, counter, 0
+    m.monitor_data.measured_joint_position.value.extend([0.0] * 7)
+    m.connection_info.session_state = pb.SESSION_COMMANDING_ACTIVE
+    m.connection_info.quality = pb.QUALITY_EXCELLENT
+    m.ipo_data.command_mode = pb.COMMAND_TORQUE
+    return m
+
+
+def bad_datagrams() -> dict[str, bytes]:
+    full = _monitoring(10**6).SerializeToString()
+    wrong_id = _monitoring(10**6)
+    wrong_id.header.message_id = COMMAND_MESSAGE_ID
+    missing = _monitoring(10**6)
+    missing.connection_info.ClearField("quality")
+    return {
+        "garbage": b"\x8f\xff\x00not FRI at all\xff",
+        "truncated": full[: len(full) - 20],
+        "wrong id": wrong_id.SerializeToString(),
+        "missing required": missing.SerializePartialToString(),
+    }
+
+
+@pytest.mark.slow
+def test_fri_session_walk_hold_spring_bad_datagrams_and_a_killed_controller(tmp_path):
+    period_s, stiffness, force = 0.002, 500.0, 10.0
+    stack, bus, watch, udp = start_fri_stack(tmp_path, 2)
+    try:
+        t0 = time.monotonic()
+        active = watch.wait(lambda s: s.fri.session_state == "COMMANDING_ACTIVE" and not s.holding, 30, "applying")
+        walk_s = time.monotonic() - t0
+        states = watch.since(0)
+        seen = [s.fri.session_state for s in states]
+        order = [x for i, x in enumerate(seen) if i == 0 or seen[i - 1] != x]
+        assert order[-4:] == ["MONITORING_WAIT", "MONITORING_READY", "COMMANDING_WAIT", "COMMANDING_ACTIVE"], order
+        # Hold: the impedance controller keeps the TCP where the session started, for 3 s.
+        p0 = np.asarray(active.pose_tool_base.position_m)
+        n0 = len(watch.states)
+        time.sleep(3.0)
+        held = watch.since(n0)
+        drift = max(np.linalg.norm(np.asarray(s.pose_tool_base.position_m) - p0) for s in held)
+        assert drift < 1e-3
+        assert (held[-1].seq - held[0].seq) * period_s > 2.8
+        # Spring: 10 N along y at the TCP, pushed into the emulated robot as in the simulation.
+        bus.session.put(KEYS.perturb, encode(Perturbation(wrench=[0.0, force, 0.0, 0.0, 0.0, 0.0])))
+        time.sleep(2.5)
+        n1 = len(watch.states)
+        time.sleep(1.0)
+        window = watch.since(n1)
+        deflection = np.median([np.asarray(s.pose_tool_base.position_m) - p0 for s in window], axis=0)
+        assert deflection[1] == pytest.approx(force / stiffness, rel=0.03)
+        assert abs(deflection[0]) < 0.03 * force / stiffness and abs(deflection[2]) < 0.03 * force / stiffness
+        # The robot's own external torque estimate, in the stack's sign, is what the push applies.
+        assert np.median([s.tau_external_nm[0] for s in window]) != 0.0
+        # Bad datagrams at the gateway's port: each rejected with an event, nothing else disturbed.
+        rejected_before = watch.state().fri.datagrams_rejected
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for data in bad_datagrams().values():
+                s.sendto(data, ("127.0.0.1", udp))
+                time.sleep(0.05)
+        time.sleep(0.5)
+        rejections = [e for e in watch.event_list() if e.code == "fri_rejected"]
+        assert len(rejections) >= 1  # repeats within event_interval_s are folded into one event with a count
+        assert watch.state().fri.datagrams_rejected - rejected_before == 4
+        assert watch.state().fri.session_state == "COMMANDING_ACTIVE" and stack.alive("gateway")
+        # A killed controller: zero overlay within the stale timeout, position following the measurement.
+        bus.session.put(KEYS.perturb, encode(Perturbation(wrench=[0.0] * 6, duration_s=0.0)))
+        time.sleep(1.0)
+        n2 = len(watch.states)
+        stack.kill("controller", signal.SIGKILL)
+        time.sleep(1.0)
+        last_command = max(decode(c, JointTorqueCommand).seq for c in watch.commands)
+        after = watch.since(n2)
+        fallback = next(s for s in after if s.fri.hold_reason == "stale_command")
+        age_s = (fallback.seq - last_command) * period_s
+        assert 0.02 < age_s <= 0.02 + 2 * period_s
+        later = [s for s in after if s.seq > fallback.seq]
+        assert later and all(s.tau_commanded_nm == [0.0] * 7 for s in later)
+        assert all(s.fri.q_commanded_sent_rad == s.q_rad for s in later[5:])
+        assert all(s.fri.session_state == "COMMANDING_ACTIVE" for s in after)  # the robot saw no gap
+        assert any(e.code == "fri_stale_command" for e in watch.event_list())
+        # The controller comes back: its torques ramp in again by themselves.
+        stack.start("controller")
+        watch.wait(lambda s: not s.holding and s.fri.torque_ramp == 1.0, 30, "a restarted controller applied")
+        print(f"\nwalk {walk_s:.2f} s, hold drift {drift * 1e3:.3f} mm, spring {deflection[1] * 1e3:.3f} mm vs "
+              f"F/K {force / stiffness * 1e3:.1f} mm, fallback after {age_s * 1e3:.1f} ms")
+    finally:
+        bus.close()
+        stack.stop()
+
+
+class Relay:
+    """UDP between fri-mock and the gateway, delaying the replies on demand (loopback only)."""
+
+    def __init__(self, gateway_port: int) -> None:
+        self.front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.front.bind(("127.0.0.1", 0))
+        self.back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.back.bind(("127.0.0.1", 0))
+        self.port = self.front.getsockname()[1]
+        self.gateway = ("127.0.0.1", gateway_port)
+        self.delay_s = 0.0
+        self.mock: tuple | None = None
+        self._queue: collections.deque = collections.deque()
+        self._stop = threading.Event()
+        for sock in (self.front, self.back):
+            sock.settimeout(0.1)
+        self._threads = [threading.Thread(target=t, daemon=True) for t in (self._forward, self._backward, self._deliver)]
+        for t in self._threads:
+            t.start()
+
+    def _forward(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data, self.mock = self.front.recvfrom(4096)
+                self.back.sendto(data, self.gateway)
+            except (TimeoutError, OSError):
+                continue
+
+    def _backward(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.back.recv(4096)
+            except (TimeoutError, OSError):
+                continue
+            if self.delay_s > 0.0:
+                self._queue.append((time.perf_counter() + self.delay_s, data))
+            elif self.mock is not None:
+                self.front.sendto(data, self.mock)
+
+    def _deliver(self) -> None:
+        while not self._stop.is_set():
+            if not self._queue:
+                time.sleep(0.0002)
+                continue
+            due, data = self._queue[0]
+            while time.perf_counter() < due:
+                pass
+            self._queue.popleft()
+            self.front.sendto(data, self.mock)
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=1.0)
+        self.front.close()
+        self.back.close()
+
+
+@pytest.mark.slow
+def test_late_replies_end_commanding_and_reentry_holds_until_impctl_resume(tmp_path):
+    from services.impctl.cli import main as impctl
+
+    period_ms = 4
+    relay = None
+    stack = bus = None
+    try:
+        udp = free_udp_port()
+        relay = Relay(udp)
+        stack, bus, watch, _ = start_fri_stack(tmp_path, period_ms, {"auto_reenter": True}, gateway_port=udp,
+                                               mock_target=relay.port)
+        watch.wait(lambda s: s.fri.session_state == "COMMANDING_ACTIVE" and not s.holding, 30, "applying")
+        time.sleep(0.5)
+        relay.delay_s = 0.75 * period_ms * 1e-3  # after half the period: late
+        late_from = watch.state().fri.robot_sequence_counter
+        t0 = time.monotonic()
+        left = watch.wait(lambda s: s.fri.session_state != "COMMANDING_ACTIVE", 10, "commanding ended")
+        drop_s = time.monotonic() - t0
+        assert left.fri.quality in ("FAIR", "POOR") and left.fri.session_state == "MONITORING_WAIT"
+        events = watch.event_list()
+        abort = next(e for e in events if e.code == "fri_mock_state" and "commanding aborted" in e.message)
+        assert "quality FAIR" in abort.message or "quality POOR" in abort.message
+        ended = next(e for e in events if e.code == "fri_commanding_ended")
+        drop_cycles = abort.seq - late_from
+        assert 30 <= drop_cycles <= 150  # fair_late_fraction 0.6 of 100 cycles, give or take the missing ones
+        assert ended.source == "gateway"
+        # Timely replies again: quality recovers, the emulator re-enters commanding, the gateway holds.
+        relay.delay_s = 0.0
+        watch.wait(lambda s: s.fri.session_state == "COMMANDING_ACTIVE", 15, "commanding re-entered")
+        time.sleep(1.0)
+        n = len(watch.states)
+        time.sleep(0.5)
+        held = watch.since(n)
+        assert held and all(s.fri.hold_reason == "reentry" and s.tau_commanded_nm == [0.0] * 7 for s in held)
+        assert any(e.code == "fri_reentry_hold" for e in watch.event_list())
+        assert impctl(["--endpoint", stack.endpoint, "resume", "--reason", "test"]) == 0
+        resumed = watch.wait(lambda s: not s.holding and s.fri.torque_ramp == 1.0, 5, "resumed")
+        assert resumed.fri.session_state == "COMMANDING_ACTIVE"
+        assert impctl(["--endpoint", stack.endpoint, "resume"]) == 1  # nothing left to resume
+        print(f"\nlate replies ended commanding after {drop_cycles} cycles ({drop_s:.2f} s wall)")
+    finally:
+        if bus is not None:
+            bus.close()
+        if stack is not None:
+            stack.stop()
+        if relay is not None:
+            relay.close()
+
