@@ -129,6 +129,9 @@ class FriConfig(Section, kw_only=True):
     """A repeating warning (clamps, rejected datagrams) is sent at most this often, with a count of the rest."""
     spin_us: Annotated[float, Meta(ge=0.0, le=1000.0)] = 0.0
     """Poll the socket for this long before blocking (an idle vCPU wakes slowly here); 0: block at once."""
+    thread_priority: Annotated[int, Meta(ge=0, le=99)] = 0
+    """1..99: run the UDP thread under SCHED_FIFO at this priority (needs CAP_SYS_NICE; an event says if refused);
+    0: the normal scheduler. The thread blocks between datagrams, so it never starves the machine."""
 
 
 class FriMockConfig(Section, kw_only=True):

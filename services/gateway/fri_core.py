@@ -114,6 +114,12 @@ class _Robot:
     tracking: float = 0.0
 
 
+def _fmt(value: int | str, names: tuple[str, ...] | None) -> str:
+    if value in (-1, ""):
+        return "unknown"
+    return wire.name_of(names, value) if names and isinstance(value, int) else str(value)
+
+
 def _drive_summary(drives) -> str:
     if not drives:
         return ""
@@ -122,6 +128,16 @@ def _drive_summary(drives) -> str:
     if all(d == 0 for d in drives):
         return "OFF"
     return "TRANSITIONING"
+
+
+def _joints(vector: pb.JointVector, field: str) -> list[float]:
+    """The 7 finite values of a joint vector (fast path; the detailed reason comes from ``wire.joint_values``)."""
+    values = list(vector.value)
+    if len(values) == N_JOINTS:
+        total = sum(values)
+        if total - total == 0.0:  # NaN and inf (also a sum overflowing to inf) fail this
+            return values
+    return wire.joint_values(vector, field)
 
 
 class FriGatewayCore:
@@ -170,6 +186,8 @@ class FriGatewayCore:
         self._silent = False
         self._last_rx_ns: int | None = None
         self._throttle: dict[str, tuple[int, int]] = {}
+        self._reported: dict[str, int | str] = {}
+        self._book_pending = False
         self.events: list[Event] = []
 
     # -- events -----------------------------------------------------------------------------------------
@@ -188,6 +206,7 @@ class FriGatewayCore:
                                  source=SOURCE))
 
     def drain_events(self) -> list[Event]:
+        self._bookkeep()
         events, self.events = self.events, []
         return events
 
@@ -229,6 +248,7 @@ class FriGatewayCore:
         ``dropped``: datagrams of a backlog the node skipped just before this one (not counted as lost).
         A rejected datagram changes nothing but the rejection count and an event.
         """
+        self._bookkeep()  # of the previous message, before its parse is overwritten
         self._replied = False
         self.accepted = False
         try:
@@ -259,16 +279,16 @@ class FriGatewayCore:
         q = None
         md = msg.monitor_data
         if md.HasField("measured_joint_position"):
-            q = wire.joint_values(md.measured_joint_position, "monitor_data.measured_joint_position")
+            q = _joints(md.measured_joint_position, "monitor_data.measured_joint_position")
         elif session != IDLE:
             raise FriWireError("no monitor_data.measured_joint_position outside IDLE")
         for field in ("measured_torque", "external_torque", "commanded_torque", "commanded_joint_position"):
             if md.HasField(field):
-                wire.joint_values(getattr(md, field), f"monitor_data.{field}")
+                _joints(getattr(md, field), f"monitor_data.{field}")
         ipo_q = None
         ipo = msg.ipo_data
         if ipo.HasField("joint_position"):
-            ipo_q = wire.joint_values(ipo.joint_position, "ipo_data.joint_position")
+            ipo_q = _joints(ipo.joint_position, "ipo_data.joint_position")
         if session in (COMMANDING_WAIT, COMMANDING_ACTIVE) and not ipo.HasField("command_mode"):
             raise FriWireError(f"{wire.SESSION_STATES[session]} without ipo_data.command_mode: what to send is unknown")
         mode = ipo.command_mode if ipo.HasField("command_mode") else CMD_NONE
@@ -309,49 +329,14 @@ class FriGatewayCore:
                 stamp = robot_stamp
         self.stamp_ns = stamp
         self._started = True
-        # What the robot reports.
-        changes: list[tuple[str, str, str, Level]] = []
-
-        def track(label: str, old: int | str, new: int | str, names: tuple[str, ...] | None, level: Level = "info") -> None:
-            if old == new:
-                return
-
-            def fmt(v: int | str) -> str:
-                if v in (-1, ""):
-                    return "unknown"
-                return wire.name_of(names, v) if names and isinstance(v, int) else str(v)
-
-            changes.append((label, fmt(old), fmt(new), level))
-
+        # What the reply depends on; the rest of the message is read after the reply (``_bookkeep``).
         session = ci.session_state
-        track("session state", r.session if previous_session is not None else -1, session, wire.SESSION_STATES)
-        track("connection quality", r.quality if previous_session is not None else -1, ci.quality, wire.QUALITIES,
-              "warning" if ci.quality < wire.GOOD and session >= COMMANDING_WAIT else "info")
-        safety = info.safety_state if info.HasField("safety_state") else SAFETY_NORMAL
-        track("safety state", r.safety if previous_session is not None else -1, safety, wire.SAFETY_STATES,
-              "error" if safety != SAFETY_NORMAL else "info")
-        op = info.operation_mode if info.HasField("operation_mode") else -1
-        track("operation mode", r.operation_mode, op, wire.OPERATION_MODES)
-        ctrl = info.control_mode if info.HasField("control_mode") else -1
-        track("control mode", r.control_mode, ctrl, wire.CONTROL_MODES)
-        mode = ipo.command_mode if ipo.HasField("command_mode") else -1
-        track("client command mode", r.command_mode, mode, wire.COMMAND_MODES)
-        drives = tuple(info.drive_state)
-        drive = _drive_summary(drives)
-        track("drive state", r.drive, drive, None, "warning" if drive and drive != "ACTIVE" else "info")
-        r.session, r.quality, r.safety = session, ci.quality, safety
-        r.operation_mode, r.control_mode, r.command_mode = op, ctrl, mode
-        r.overlay_type = ipo.overlay_type if ipo.HasField("overlay_type") else -1
-        r.drive, r.drives = drive, drives
-        r.tracking = ipo.tracking_performance if ipo.HasField("tracking_performance") else 0.0
+        r.session, r.quality = session, ci.quality
+        r.safety = info.safety_state if info.HasField("safety_state") else SAFETY_NORMAL
+        r.command_mode = ipo.command_mode if ipo.HasField("command_mode") else -1
         r.ipo_q = ipo_q
-        r.tau_measured = list(md.measured_torque.value) if md.HasField("measured_torque") else None
-        r.tau_external = list(md.external_torque.value) if md.HasField("external_torque") else None
-        r.tau_commanded = list(md.commanded_torque.value) if md.HasField("commanded_torque") else None
         r.q_commanded = list(md.commanded_joint_position.value) if md.HasField("commanded_joint_position") else None
-        r.wrench = list(md.external_force.element) if md.HasField("external_force") else None
-        for label, old, new, level in changes:
-            self._emit(level, "fri_state", f"{label}: {old} -> {new}")
+        self._book_pending = True
         # Velocity: low-passed finite difference over the robot's own time step.
         if q is not None:
             if self._q_prev is not None:
@@ -364,6 +349,39 @@ class FriGatewayCore:
         # Session transitions of the commanding phase.
         if previous_session != session:
             self._on_session_change(previous_session, session)
+
+    def _bookkeep(self) -> None:
+        """After the reply: the fields only the published state needs, and an event for every change the robot
+        reports (session, quality, safety, modes, drives). Reads the message parsed last."""
+        if not self._book_pending:
+            return
+        self._book_pending = False
+        r, msg = self.robot, self._msg
+        md, ipo, info = msg.monitor_data, msg.ipo_data, msg.robot_info
+        r.operation_mode = info.operation_mode if info.HasField("operation_mode") else -1
+        r.control_mode = info.control_mode if info.HasField("control_mode") else -1
+        r.overlay_type = ipo.overlay_type if ipo.HasField("overlay_type") else -1
+        r.drives = tuple(info.drive_state)
+        r.drive = _drive_summary(r.drives)
+        r.tracking = ipo.tracking_performance if ipo.HasField("tracking_performance") else 0.0
+        r.tau_measured = list(md.measured_torque.value) if md.HasField("measured_torque") else None
+        r.tau_external = list(md.external_torque.value) if md.HasField("external_torque") else None
+        r.tau_commanded = list(md.commanded_torque.value) if md.HasField("commanded_torque") else None
+        r.wrench = list(md.external_force.element) if md.HasField("external_force") else None
+        commanding = r.session >= COMMANDING_WAIT
+        for label, value, names, level in (
+            ("session state", r.session, wire.SESSION_STATES, "info"),
+            ("connection quality", r.quality, wire.QUALITIES, "warning" if r.quality < wire.GOOD and commanding else "info"),
+            ("safety state", r.safety, wire.SAFETY_STATES, "error" if r.safety != SAFETY_NORMAL else "info"),
+            ("operation mode", r.operation_mode, wire.OPERATION_MODES, "info"),
+            ("control mode", r.control_mode, wire.CONTROL_MODES, "info"),
+            ("client command mode", r.command_mode, wire.COMMAND_MODES, "info"),
+            ("drive state", r.drive, None, "warning" if r.drive and r.drive != "ACTIVE" else "info"),
+        ):
+            old = self._reported.get(label, -1)
+            if old != value:
+                self._reported[label] = value
+                self._emit(level, "fri_state", f"{label}: {_fmt(old, names)} -> {_fmt(value, names)}")
 
     def _on_session_change(self, old: int | None, new: int) -> None:
         if new == COMMANDING_WAIT:
@@ -570,6 +588,7 @@ class FriGatewayCore:
 
     def state(self) -> RobotState | None:
         """The robot state of the last accepted message (after its reply), or None before the first one with q."""
+        self._bookkeep()
         r = self.robot
         if r.q is None:
             return None

@@ -14,9 +14,11 @@ Inputs: ``robot/command`` (the controller), ``gateway/resume`` (put, or a confir
 from __future__ import annotations
 
 import gc
+import os
 import select
 import socket
 import struct
+import sys
 import threading
 import time
 
@@ -152,6 +154,13 @@ class FriGatewayNode:
         return time.time_ns()
 
     def _loop(self) -> None:
+        if self.cfg.thread_priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.cfg.thread_priority))
+                self.events.emit("info", "fri_priority", f"UDP thread runs under SCHED_FIFO {self.cfg.thread_priority}")
+            except (OSError, AttributeError) as exc:
+                self.events.emit("warning", "fri_priority", f"SCHED_FIFO {self.cfg.thread_priority} refused ({exc}): "
+                                 "the UDP thread runs under the normal scheduler")
         while not self._stop.is_set():
             try:
                 self._cycle()
@@ -204,6 +213,9 @@ class FriGatewayNode:
     def start(self) -> None:
         gc.collect()
         gc.freeze()  # what exists now (models, modules) is never scanned again: shorter collection pauses
+        # A thread that holds the GIL keeps it for up to the switch interval (5 ms by default) while the UDP thread
+        # waits with a datagram in hand: ask for a hand-over after 0.2 ms instead.
+        sys.setswitchinterval(0.0002)
         self._thread = threading.Thread(target=self._loop, name="fri-gateway", daemon=True)
         self._thread.start()
 

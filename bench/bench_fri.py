@@ -1,0 +1,310 @@
+#!/usr/bin/env python
+"""Benchmark of the FRI gateway: the time from a monitoring message's arrival to the gateway's reply.
+
+    python bench/bench_fri.py [--quick] [--json OUT] [--period-ms 1] [--spin-us 0]
+
+1. The gateway core alone, in this process, on messages recorded from fri-mock: what one datagram costs
+   (decode, checks, reply) and what the published state costs after the reply.
+2. The whole FRI path as processes at the chosen send period (1 ms by default): zenoh router, FRI gateway,
+   impedance controller and fri-mock. The gateway timestamps each datagram's arrival in the kernel
+   (SO_TIMESTAMPNS) and reports, per step, the time until its reply left (``RobotState.fri.reply_latency_us``):
+   median and p99 over the steps while commanding is active, beside the send period. The emulator's own
+   round trip (its send to the reply's arrival) is reported too, and so are the shares of fresh commands.
+   Reference, timed in the same run: the round trip of a raw UDP echo between two Python processes, paced
+   at the same period. Run twice: the gateway's UDP thread under the normal scheduler, and under SCHED_FIFO 50
+   (``[fri] thread_priority``, as a robot PC would run it).
+
+Child processes are started by this script on free loopback ports and stopped by PID in ``finally``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import msgspec  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def stats(values_us) -> dict:
+    a = np.asarray(values_us, dtype=float)
+    if a.size == 0:
+        return {"median_us": float("nan"), "p99_us": float("nan"), "n": 0}
+    return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)), "n": int(a.size)}
+
+
+def fmt(s: dict) -> str:
+    return f"{s['median_us']:8.1f} / {s['p99_us']:8.1f} us (n={s['n']})"
+
+
+def child_env() -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.setdefault("IMP_LOG_LEVEL", "WARNING")
+    return env
+
+
+def stop_pid(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
+    if proc.poll() is not None:
+        return
+    try:
+        os.kill(proc.pid, signal.SIGTERM)
+        proc.wait(timeout_s)
+    except ProcessLookupError:
+        return
+    except subprocess.TimeoutExpired:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout_s)
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# -- 1. the core alone --------------------------------------------------------------------------------------
+
+
+def bench_core(n: int) -> dict:
+    from common.config import StackConfig
+    from services.fri_mock.core import MockController
+    from services.gateway.fri_core import FriGatewayCore, PinocchioKinematics
+
+    config = msgspec.convert({"fri_mock": {"send_period_ms": 1}}, StackConfig)
+    mock = MockController(config)
+    recorder = FriGatewayCore(config.fri)
+    messages = []
+    t = 0
+    while len(messages) < n:  # a session up to commanding, then n more messages
+        data = mock.tick(t)
+        mock.mark_sent(t)
+        reply = recorder.on_datagram(data, t)
+        if reply is not None:
+            mock.on_datagram(reply, t + 100_000)
+        if mock.session == 4:
+            messages.append(data)
+        t += mock.period_ns
+    core = FriGatewayCore(config.fri, PinocchioKinematics(config.tool))
+    from common.codec import encode
+    from common.messages import JointTorqueCommand
+
+    reply_ns, state_ns = [], []
+    for i, data in enumerate(messages):
+        a = time.perf_counter_ns()
+        core.on_datagram(data, i)
+        b = time.perf_counter_ns()
+        encode(core.state())
+        c = time.perf_counter_ns()
+        core.submit_command(JointTorqueCommand(seq=core.seq, tau_nm=[0.1] * 7))
+        core.drain_events()
+        reply_ns.append(b - a)
+        state_ns.append(c - b)
+    return {"on_datagram": stats(np.asarray(reply_ns) * 1e-3), "state_and_encode": stats(np.asarray(state_ns) * 1e-3),
+            "message_bytes": len(messages[-1])}
+
+
+# -- 2. the reference: a raw UDP echo between two processes ---------------------------------------------------
+
+
+ECHO = """
+import socket, sys
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.bind(("127.0.0.1", int(sys.argv[1])))
+s.settimeout(10.0)
+while True:
+    try:
+        data, addr = s.recvfrom(2048)
+    except TimeoutError:
+        break
+    if data == b"stop":
+        break
+    s.sendto(data, addr)
+"""
+
+
+def bench_udp_echo(n: int, period_s: float) -> dict:
+    port = free_port(socket.SOCK_DGRAM)
+    proc = subprocess.Popen([sys.executable, "-c", ECHO, str(port)], env=child_env())
+    rtt = []
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.settimeout(1.0)
+            payload = b"x" * 464
+            for _ in range(50):  # until the echo listens
+                try:
+                    s.sendto(payload, ("127.0.0.1", port))
+                    s.recvfrom(2048)
+                    break
+                except (TimeoutError, ConnectionRefusedError):
+                    time.sleep(0.1)
+            start = time.perf_counter_ns()
+            for k in range(n):
+                deadline = start + int(k * period_s * 1e9)
+                while time.perf_counter_ns() < deadline:
+                    if deadline - time.perf_counter_ns() > 300_000:
+                        time.sleep(0.0001)
+                a = time.perf_counter_ns()
+                s.sendto(payload, ("127.0.0.1", port))
+                try:
+                    s.recvfrom(2048)
+                except TimeoutError:
+                    continue
+                rtt.append((time.perf_counter_ns() - a) * 1e-3)
+            s.sendto(b"stop", ("127.0.0.1", port))
+    finally:
+        stop_pid(proc)
+    return stats(rtt)
+
+
+# -- 3. the whole FRI path -------------------------------------------------------------------------------------
+
+
+def bench_stack(duration_s: float, period_ms: int, spin_us: float, priority: int = 0) -> dict:
+    from common.bus import ZenohBus
+    from common.codec import decode
+    from common.config import BusConfig
+    from common.keys import Keys
+    from common.messages import FriMockStatus, RobotState
+
+    keys = Keys()
+    tcp = free_port()
+    udp = free_port(socket.SOCK_DGRAM)
+    endpoint = f"tcp/127.0.0.1:{tcp}"
+    config = {
+        "bus": {"endpoint": endpoint},
+        "gateway": {"backend": "fri", "mode": "realtime"},
+        "fri": {"bind_address": "127.0.0.1", "port": udp, "spin_us": spin_us, "thread_priority": priority},
+        # Relaxed quality rules: a stall of this shared machine must not end the measurement.
+        "fri_mock": {"gateway_port": udp, "send_period_ms": period_ms, "publish_truth": False,
+                     "poor_consecutive_missing": 1000, "poor_missing_fraction": 0.9, "fair_missing_fraction": 0.8,
+                     "fair_late_fraction": 0.9},
+    }
+    tmp = Path(tempfile.mkdtemp(prefix="bench_fri_"))
+    path = tmp / "session.toml"
+    path.write_bytes(msgspec.toml.encode(config))
+    procs: list[subprocess.Popen] = []
+    bus = None
+    states: list[bytes] = []
+    statuses: list[bytes] = []
+
+    def start(*args: str) -> None:
+        log = open(tmp / f"{args[1]}.log", "wb")  # noqa: SIM115 - lives as long as the child
+        procs.append(subprocess.Popen([sys.executable, *args], env=child_env(), cwd=REPO, stdout=log, stderr=subprocess.STDOUT))
+
+    try:
+        start("-m", "services.router", "--listen", endpoint)
+        time.sleep(1.0)
+        start("-m", "services.gateway", "--config", str(path))
+        start("-m", "services.controller", "--config", str(path))
+        bus = ZenohBus(BusConfig(endpoint=endpoint), mode="client")
+        deadline = time.monotonic() + 60
+        while len(bus.alive(keys.alive_all)) < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        bus.subscribe(keys.state, lambda k, p: states.append(p))
+        bus.subscribe(keys.fri_mock_status, lambda k, p: statuses.append(p))
+        start("-m", "services.fri_mock", "--config", str(path))
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            if states and decode(states[-1], RobotState).fri.session_state == "COMMANDING_ACTIVE":
+                break
+            time.sleep(0.05)
+        n0, s0 = len(states), len(statuses)
+        t0 = time.monotonic()
+        time.sleep(duration_s)
+        wall_s = time.monotonic() - t0
+        window = [decode(p, RobotState) for p in states[n0:]]
+        mock = [decode(p, FriMockStatus) for p in statuses[s0:]]
+    finally:
+        if bus is not None:
+            bus.close()
+        for proc in reversed(procs):
+            stop_pid(proc)
+    active = [s for s in window if s.fri.session_state == "COMMANDING_ACTIVE" and s.fri.replied]
+    latency = stats([s.fri.reply_latency_us for s in active])
+    fresh = late = missed = 0
+    if len(window) > 1:
+        fresh = window[-1].cycles_fresh - window[0].cycles_fresh
+        late = window[-1].cycles_late - window[0].cycles_late
+        missed = window[-1].cycles_missed - window[0].cycles_missed
+    robot_s = (window[-1].stamp_ns - window[0].stamp_ns) * 1e-9 if len(window) > 1 else 0.0
+    return {
+        "period_us": period_ms * 1000.0,
+        "reply_latency": latency,
+        "share_active": len(active) / max(1, len(window)),
+        "emulator_round_trip_median_us": float(np.median([m.latency_median_us for m in mock])) if mock else float("nan"),
+        "emulator_round_trip_p99_us": float(np.max([m.latency_p99_us for m in mock])) if mock else float("nan"),
+        "commands_fresh_late_missed": [fresh, late, missed],
+        "monitoring_lost": window[-1].fri.monitoring_lost - window[0].fri.monitoring_lost if len(window) > 1 else 0,
+        "robot_time_per_wall_s": robot_s / wall_s if wall_s else 0.0,
+        "spin_us": spin_us,
+        "thread_priority": priority,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="bench/bench_fri.py", description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="shorter runs (noisier)")
+    parser.add_argument("--json", metavar="OUT", help="also write the figures as JSON")
+    parser.add_argument("--period-ms", type=int, default=1, help="fri-mock's send period (default: 1)")
+    parser.add_argument("--spin-us", type=float, default=0.0, help="[fri] spin_us of the gateway (default: 0)")
+    parser.add_argument("--priority", type=int, default=None,
+                        help="[fri] thread_priority of the gateway (default: one run with 0, one with 50)")
+    args = parser.parse_args(argv)
+    n = 2000 if args.quick else 10000
+    duration = 4.0 if args.quick else 15.0
+    load = os.getloadavg()
+    print(f"FRI gateway benchmark: {os.cpu_count()} cores, load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, "
+          f"Python {sys.version.split()[0]}", flush=True)
+    results: dict = {}
+    core = bench_core(n)
+    results["core"] = core
+    print("\n1. gateway core alone (in process, messages recorded from fri-mock, "
+          f"{core['message_bytes']} B each)")
+    print(f"  on_datagram (decode, checks, reply)      median / p99 {fmt(core['on_datagram'])}")
+    print(f"  state() + JSON encode, after the reply     median / p99 {fmt(core['state_and_encode'])}")
+    echo = bench_udp_echo(n // 2, args.period_ms * 1e-3)
+    results["udp_echo_reference"] = echo
+    priorities = [args.priority] if args.priority is not None else [0, 50]
+    results["stack"] = {}
+    for priority in priorities:
+        stack = bench_stack(duration, args.period_ms, args.spin_us, priority)
+        results["stack"][f"priority_{priority}"] = stack
+        lat = stack["reply_latency"]
+        sched = f"SCHED_FIFO {priority}" if priority else "the normal scheduler"
+        print(f"\n2. the FRI path as processes (router, FRI gateway, controller, fri-mock), send period {args.period_ms} ms, "
+              f"{duration:g} s, gateway UDP thread under {sched}")
+        print(f"  reply latency: datagram arrival (kernel) -> reply sent   median / p99 {fmt(lat)}")
+        print(f"    = {lat['median_us'] / stack['period_us'] * 100:.1f} % / {lat['p99_us'] / stack['period_us'] * 100:.1f} % "
+              f"of the {stack['period_us']:g} us send period (aim: median under 200 us)")
+        print(f"  emulator round trip (send -> reply arrival)            median {stack['emulator_round_trip_median_us']:.1f} us, "
+              f"worst window p99 {stack['emulator_round_trip_p99_us']:.1f} us")
+        print(f"  reference: raw UDP echo between two processes, paced   median / p99 {fmt(echo)}")
+        f, lt, m = stack["commands_fresh_late_missed"]
+        total = max(1, f + lt + m)
+        print(f"  controller commands fresh / late / missed: {f / total:.1%} / {lt / total:.1%} / {m / total:.1%}; "
+              f"monitoring lost {stack['monitoring_lost']}; steps in COMMANDING_ACTIVE {stack['share_active']:.1%}; "
+              f"robot time per wall second {stack['robot_time_per_wall_s']:.2f}")
+    load = os.getloadavg()
+    print(f"\nload at the end {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
