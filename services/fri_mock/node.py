@@ -36,7 +36,10 @@ class FriMockNode:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        self._target = (self.cfg.gateway_address, self.cfg.gateway_port)
+        try:  # resolved once: a host name (a compose service) would otherwise be looked up on every send
+            self._target = (socket.gethostbyname(self.cfg.gateway_address), self.cfg.gateway_port)
+        except OSError as exc:
+            raise ValueError(f"[fri_mock] gateway_address {self.cfg.gateway_address!r} does not resolve: {exc}") from None
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.bind((self.cfg.bind_address, self.cfg.bind_port))
