@@ -213,7 +213,7 @@ class Replayer:
             remaining = deadline_ns + self._paused_ns - self.clock()
             if remaining <= spin_ns:
                 break
-            self._stop.wait(min((remaining - spin_ns) * 1e-9, 0.05))
+            time.sleep(min((remaining - spin_ns) * 1e-9, 0.05))  # short slices: stop and pause are seen soon
         target = deadline_ns + self._paused_ns
         while self.clock() < target:
             pass
@@ -271,6 +271,7 @@ class Replayer:
         wall_s = (self.clock() - t_start - self._paused_ns) * 1e-9
         if on_progress is not None:
             on_progress(self)
+        self.errors_ns = errors[:n_errors] if errors is not None else None
         timing = None
         if errors is not None and n_errors:
             e = errors[:n_errors] * 1e-3
