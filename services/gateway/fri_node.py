@@ -1,8 +1,8 @@
 """The FRI gateway's thin node: one UDP socket towards the robot controller, the bus towards the stack.
 
 One thread owns the socket. For every monitoring datagram it asks the core for the reply and sends it at
-once, before anything else, so the reply never waits for the bus; then it publishes the robot state and the
-events. The controller's commands arrive on zenoh's thread and only replace the newest command kept in the
+once, before anything else; then it builds the robot state and hands it, with the events, to a publisher
+thread, so the reply never waits for the bus (whose control publishers block rather than drop). The controller's commands arrive on zenoh's thread and only replace the newest command kept in the
 core. Arrival times are the kernel's receive timestamps (SO_TIMESTAMPNS), so the reply latency in
 ``RobotState.fri.reply_latency_us`` includes waking this thread.
 
@@ -13,6 +13,7 @@ Inputs: ``robot/command`` (the controller), ``gateway/resume`` (put, or a confir
 
 from __future__ import annotations
 
+import collections
 import gc
 import os
 import select
@@ -61,6 +62,10 @@ class FriGatewayNode:
         self._poll = select.poll()
         self._poll.register(self.sock, select.POLLIN)
         self._pending: tuple[bytes, tuple, int] | None = None
+        self._outbox: collections.deque = collections.deque()
+        self._out_ready = threading.Event()
+        self._out_dropped = 0
+        self._publisher: threading.Thread | None = None
         self._put_state = bus.publisher(self.keys.state, control=True)
         bus.subscribe(self.keys.command, self._on_command)
         bus.subscribe(self.keys.gateway_resume, self._on_resume)
@@ -178,7 +183,8 @@ class FriGatewayNode:
         if got is None:
             with self._lock:
                 core.on_silence(now)
-            self._publish_events()
+                events = core.drain_events()
+            self._hand_over(None, events)
             return
         got, dropped = self._newest(got)
         data, addr, arrived_ns = got
@@ -191,7 +197,8 @@ class FriGatewayNode:
             with self._lock:
                 core._emit("warning", "fri_foreign_datagram", f"datagram from {addr[0]}:{addr[1]} ignored: only the "
                            f"controller at {self._allowed} is accepted", now_ns=now)
-            self._publish_events()
+                events = core.drain_events()
+            self._hand_over(None, events)
             return
         with self._lock:
             reply = core.on_datagram(data, now, dropped)
@@ -203,10 +210,39 @@ class FriGatewayNode:
             core.latency_us = (time.time_ns() - arrived_ns) * 1e-3 if reply is not None else 0.0
             state = core.state() if core.accepted else None
             events = core.drain_events()
-        if state is not None:
-            self._put_state(encode(state))
-        for event in events:
-            self.events.publish(event)
+        self._hand_over(state, events)
+
+    def _hand_over(self, state, events) -> None:
+        """To the publisher thread: a congested bus (publishers block rather than drop) must never hold up the
+        next reply. Beyond 500 waiting states the oldest go, counted in an event."""
+        if state is None and not events:
+            return
+        self._outbox.append((state, events))
+        if len(self._outbox) > 500:
+            self._outbox.popleft()
+            self._out_dropped += 1
+        self._out_ready.set()
+
+    def _publish_loop(self) -> None:
+        reported = 0
+        while not self._stop.is_set():
+            self._out_ready.wait(0.2)
+            self._out_ready.clear()
+            while self._outbox:
+                state, events = self._outbox.popleft()
+                try:
+                    if state is not None:
+                        self._put_state(encode(state))
+                    for event in events:
+                        self.events.publish(event)
+                except Exception as exc:  # noqa: BLE001 - a closing bus at shutdown, or a transport error
+                    if self._stop.is_set():
+                        return
+                    print(f"gateway: cannot publish: {exc}", flush=True)
+            if self._out_dropped != reported:
+                self.events.emit("warning", "fri_state_dropped", f"{self._out_dropped - reported} robot state(s) dropped: "
+                                 "the bus did not keep up with the robot")
+                reported = self._out_dropped
 
     # -- lifecycle --------------------------------------------------------------------------------------
 
@@ -216,11 +252,15 @@ class FriGatewayNode:
         # A thread that holds the GIL keeps it for up to the switch interval (5 ms by default) while the UDP thread
         # waits with a datagram in hand: ask for a hand-over after 0.2 ms instead.
         sys.setswitchinterval(0.0002)
+        self._publisher = threading.Thread(target=self._publish_loop, name="fri-gateway-publish", daemon=True)
+        self._publisher.start()
         self._thread = threading.Thread(target=self._loop, name="fri-gateway", daemon=True)
         self._thread.start()
 
     def stop(self) -> None:
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
+        self._out_ready.set()
+        for thread in (self._thread, self._publisher):
+            if thread is not None:
+                thread.join(timeout=2.0)
         self.sock.close()
