@@ -2,8 +2,9 @@
 
 One thread owns the socket. For every monitoring datagram it asks the core for the reply and sends it at
 once, before anything else; then it builds the robot state and hands it, with the events, to a publisher
-thread, so the reply never waits for the bus (whose control publishers block rather than drop). The controller's commands arrive on zenoh's thread and only replace the newest command kept in the
-core. Arrival times are the kernel's receive timestamps (SO_TIMESTAMPNS), so the reply latency in
+thread, so the reply never waits for the bus (whose control publishers block rather than drop). The
+controller's commands arrive on zenoh's thread and only replace the newest command kept in the core.
+Arrival times are the kernel's receive timestamps (SO_TIMESTAMPNS), so the reply latency in
 ``RobotState.fri.reply_latency_us`` includes waking this thread.
 
 Inputs: ``robot/command`` (the controller), ``gateway/resume`` (put, or a confirming get that answers
