@@ -17,6 +17,10 @@
 #   IMP_CONFIG_DIR  the robot configs (default /app/deploy/robots in the image)
 #   IMP_RECORDINGS  where recordings land (default /recordings, the volume below)
 #   IMP_PARTICIPANTS    lockstep clock participants besides the controller (default trajectory)
+#   IMP_FRI_ADDRESS the robot controller's address: the FRI gateway accepts datagrams from it only (default: any)
+#   IMP_FRI_PORT    the FRI gateway's UDP port (default 30200)
+#   IMP_FRI_BIND    the address the FRI gateway (and fri-mock) bind (default 0.0.0.0)
+#   IMP_FRI_GATEWAY where fri-mock sends (default gateway, the service's name)
 
 name: impedance-stack
 
@@ -70,7 +74,9 @@ services:
     <<: *service
     profiles: ["fri-mock"]
     command: ["python", "-m", "services.fri_mock", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
-              "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}"]
+              "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
+              "--set", "fri_mock.gateway_address=${IMP_FRI_GATEWAY:-gateway}", "--set", "fri_mock.gateway_port=${IMP_FRI_PORT:-30200}",
+              "--set", "fri_mock.bind_address=${IMP_FRI_BIND:-0.0.0.0}"]
     depends_on:
       router:
         condition: service_healthy
@@ -83,7 +89,9 @@ services:
     <<: *service
     command: ["python", "-m", "services.gateway", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
-              "--mode", "${IMP_MODE:-config}", "--lockstep-participants", "${IMP_PARTICIPANTS:-trajectory}"]
+              "--mode", "${IMP_MODE:-config}", "--lockstep-participants", "${IMP_PARTICIPANTS:-trajectory}",
+              "--set", "fri.port=${IMP_FRI_PORT:-30200}", "--set", "fri.bind_address=${IMP_FRI_BIND:-0.0.0.0}",
+              "--set", "fri.controller_address=${IMP_FRI_ADDRESS:-}"]
     # The FRI backend answers the robot controller on UDP 30200 (host network for a real robot).
     ports:
       - "30200:30200/udp"

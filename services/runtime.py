@@ -33,6 +33,8 @@ def parse_args(service: str, argv: list[str] | None, extra: Callable[[argparse.A
                         help="overrides [gateway] mode (config: keep the config file's)")
     parser.add_argument("--lockstep-participants", metavar="NAMES",
                         help="comma-separated services the lockstep clock waits for, overrides [gateway] lockstep_participants")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                        help="override one config field (VALUE as JSON, else a string); repeatable")
     parser.add_argument("--log-level", default=os.environ.get("IMP_LOG_LEVEL", "WARNING"))
     if extra:
         extra(parser)
@@ -57,10 +59,37 @@ def session_config(args: argparse.Namespace) -> StackConfig:
         gateway["lockstep_participants"] = [n.strip() for n in args.lockstep_participants.split(",") if n.strip()]
     if gateway:
         changes["gateway"] = msgspec.structs.replace(config.gateway, **gateway)
-    if changes:
+    sets = getattr(args, "set", None) or []
+    if changes or sets:
         # Round trip through validation so overrides obey the same rules as the file.
-        config = msgspec.convert(msgspec.to_builtins(msgspec.structs.replace(config, **changes)), StackConfig)
+        data = msgspec.to_builtins(msgspec.structs.replace(config, **changes))
+        for item in sets:
+            _apply_set(data, item)
+        try:
+            config = msgspec.convert(data, StackConfig)
+        except (msgspec.ValidationError, ValueError) as exc:
+            raise ConfigError(f"command-line overrides: {exc}") from None
     return config
+
+
+def _apply_set(data: dict[str, Any], item: str) -> None:
+    """``fri.controller_address=192.170.10.2`` into the config's builtins; the value is JSON when it parses."""
+    import json
+
+    path, sep, text = item.partition("=")
+    parts = path.strip().split(".")
+    if not sep or not all(parts):
+        raise ConfigError(f"--set {item!r}: expected SECTION.FIELD=VALUE (or FIELD=VALUE at the top level)")
+    try:
+        value = json.loads(text)
+    except ValueError:
+        value = text
+    node = data
+    for part in parts[:-1]:
+        if not isinstance(node.get(part), dict):
+            raise ConfigError(f"--set {item!r}: no config section {part!r}")
+        node = node[part]
+    node[parts[-1]] = value
 
 
 def run_service(service: str, build: Callable[[Any, StackConfig, argparse.Namespace], Any], argv: list[str] | None = None,

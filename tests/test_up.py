@@ -249,3 +249,60 @@ services:
     assert "    model file not found: iiwa14.xml" in result.stderr
     assert "Traceback" not in result.stderr
     assert re.search(r"impctl up: stopping .*router\nimpctl up: stopped", result.stdout)
+
+
+@pytest.mark.slow
+def test_up_through_the_fri_path_against_fri_mock(tmp_path):
+    port, fri_port = free_port(), _free_udp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    up = subprocess.Popen([sys.executable, "-m", "services.impctl", "up", "--robot", "fri-mock", "--port", str(port),
+                           "--fri-port", str(fri_port), "--state-dir", str(tmp_path / "state"), "--recordings",
+                           str(tmp_path / "rec"), "--json", "--no-echo"],
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=_env())
+    lines = JsonLines(up)
+    pids: list[int] = []
+    bus = None
+    try:
+        ready = lines.wait_for("ready", timeout=120)
+        assert list(ready["pids"]) == ["router", "recorder", "fri_mock", "gateway", "controller", "trajectory",
+                                       "ft_estimator"]
+        pids = list(ready["pids"].values())
+        bus = ZenohBus(BusConfig(endpoint=endpoint), mode="client")
+        states: list[RobotState] = []
+        bus.subscribe(KEYS.state, lambda k, p: states.append(decode(p, RobotState)))
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not (states and states[-1].fri is not None
+                                                   and states[-1].fri.session_state == "COMMANDING_ACTIVE"
+                                                   and states[-1].fri.hold_reason == ""):
+            time.sleep(0.2)
+        assert states[-1].fri.session_state == "COMMANDING_ACTIVE" and states[-1].fri.hold_reason == ""
+        assert states[-1].sample_time_s == pytest.approx(0.004)
+        start = np.array(states[-1].pose_tool_base.position_m)
+        goal = _impctl("--endpoint", endpoint, "--json", "goto", "0", "0.03", "0", "--relative", "--wait")
+        assert goal.returncode == 0, goal.stderr
+        assert json.loads(goal.stdout)["state"] == "done"
+        time.sleep(0.5)
+        moved = np.array(states[-1].pose_tool_base.position_m) - start
+        assert moved == pytest.approx([0.0, 0.03, 0.0], abs=0.005)
+        up.send_signal(signal.SIGINT)
+        assert up.wait(timeout=60) == 0
+        time.sleep(0.5)
+        assert not [pid for pid in pids if _alive(pid)]
+    finally:
+        if bus is not None:
+            bus.close()
+        if up.poll() is None:
+            up.kill()
+            up.wait(timeout=10)
+        lines.thread.join(timeout=5)
+        up.stdout.close()
+        up.stderr.close()
+        for pid in pids:
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

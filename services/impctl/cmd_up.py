@@ -31,7 +31,8 @@ def register(command) -> None:
     p.add_argument("--ns", default="lab", help="key namespace (default: %(default)s)")
     p.add_argument("--name", default="iiwa", help="robot name in the keys (default: %(default)s)")
     p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default: %(default)s)")
-    p.add_argument("--address", metavar="IP", help="the robot controller's address (--robot fri)")
+    p.add_argument("--address", metavar="IP", help="the robot controller's address (--robot fri): accept FRI from it only")
+    p.add_argument("--fri-port", type=int, default=30200, help="UDP port of the FRI gateway (default: %(default)s)")
     p.add_argument("--profile", action="append", default=[], help="also enable this compose profile (repeatable)")
     p.add_argument("--config-dir", default=str(ROOT / "deploy" / "robots"), metavar="DIR",
                    help="where the robot configs are (default: %(default)s)")
@@ -67,6 +68,10 @@ def interpolation_env(args: argparse.Namespace) -> dict[str, str]:
         env["IMP_MODE"] = args.mode
     if args.address:
         env["IMP_FRI_ADDRESS"] = args.address
+    env["IMP_FRI_PORT"] = str(args.fri_port)
+    # fri-mock and the gateway on this machine talk over loopback; a real robot reaches the gateway from outside.
+    env["IMP_FRI_BIND"] = "0.0.0.0" if args.robot == "fri" else "127.0.0.1"
+    env["IMP_FRI_GATEWAY"] = "127.0.0.1"
     return env
 
 
@@ -138,6 +143,7 @@ def _detach(args: argparse.Namespace, state_dir: Path) -> int:
     argv = [sys.executable, "-m", "services.impctl", "up", "-f", args.file, "--robot", args.robot, "--ns", args.ns,
             "--name", args.name, "--port", str(args.port), "--config-dir", args.config_dir, "--recordings",
             args.recordings, "--state-dir", str(state_dir), "--start-timeout", str(args.start_timeout), "--no-echo"]
+    argv += ["--fri-port", str(args.fri_port)]
     for flag, value in (("--mode", args.mode), ("--address", args.address), ("--duration", args.duration)):
         if value is not None:
             argv += [flag, str(value)]
