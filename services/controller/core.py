@@ -133,6 +133,20 @@ class ImpedanceController:
         self._ref_filter = PoseLowPass(np.zeros(3), np.array([1.0, 0, 0, 0]))
         self._nullspace_filter = LowPass(np.zeros(self.law.nv))
 
+    def restart(self) -> None:
+        """The robot's clock started again (a restarted gateway): the next state is a new bumpless start.
+
+        The reference goes back to the measured pose and the wrench to zero. Queued references and wrenches
+        belonged to the old session and are dropped; queued config updates apply at the next step (their stamps
+        belong to the old clock); the configuration is kept.
+        """
+        self._started = False
+        self._last_stamp_ns = None
+        self._reference = None
+        self._wrench = WrenchCommand(wrench=[0.0] * 6)
+        self._wrench_filter.value[:] = 0.0
+        self._pending = [msgspec.structs.replace(m, seq=0) for m in self._pending if isinstance(m, ControllerConfig)]
+
     # -- inputs ---------------------------------------------------------------------------------
 
     def submit(self, message: Input) -> list[str]:

@@ -19,6 +19,9 @@ from common.messages import ControllerConfig, PoseReference, RobotState, WrenchC
 from common.robot_model import load_pinocchio
 from services.controller.core import SOURCE, ImpedanceController, Rejected
 
+#: A state this many steps older than the newest one means a restarted clock, not a late datagram.
+RESTART_GAP = 100
+
 
 class ControllerNode:
     def __init__(self, bus: Bus, config: StackConfig, *, pin_model=None) -> None:
@@ -79,6 +82,12 @@ class ControllerNode:
             self.events.emit("error", "rejected", str(exc), key=key)
             return
         with self._lock:
+            if self._last_command is not None and state.seq + RESTART_GAP < self._last_seq:
+                # The step count went back: the gateway restarted. Start again, bumpless, at the measured pose.
+                self.events.emit("warning", "clock_restarted", f"robot step {state.seq} after {self._last_seq}: the "
+                                 "gateway restarted; bumpless start at the measured pose", seq=state.seq)
+                self.core.restart()
+                self._last_seq, self._last_command = -1, None
             if state.seq <= self._last_seq and self._last_command is not None:
                 # A repeated state (the gateway re-sends when it waited too long): same answer again.
                 if state.seq == self._last_seq:

@@ -142,6 +142,12 @@ class TrajectoryGenerator:
             events.append(self._event("warning", "preempted", reason))
         return events
 
+    def restart(self, reason: str) -> list[Event]:
+        """The robot clock started again: stop any goal or overlay, forget the reference and queued inputs."""
+        events = self.preempt(reason)
+        self._ref, self._pending = None, []
+        return events
+
     # -- inputs ---------------------------------------------------------------------------------
 
     def submit(self, message: Input) -> tuple[str, list[str], float | None]:

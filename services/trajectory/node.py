@@ -19,6 +19,7 @@ from common.events import EventSink
 from common.keys import Keys
 from common.messages import PoseReference, RobotState, TickAck, TrajectoryCancel, TrajectoryGoal, TrajectoryOverlay
 from common.robot_model import load_pinocchio
+from services.controller.node import RESTART_GAP
 from services.trajectory.core import SOURCE, Rejected, TrajectoryGenerator
 
 
@@ -120,6 +121,11 @@ class TrajectoryNode:
             self.events.emit("error", "rejected", str(exc), key=key)
             return
         with self._lock:
+            if self._last_seq >= 0 and state.seq + RESTART_GAP < self._last_seq:
+                # The gateway restarted: plans timed on the old clock are void.
+                for event in self.core.restart(f"robot step {state.seq} after {self._last_seq}: the gateway restarted"):
+                    self.events.publish(event)
+                self._last_seq = -1
             if state.seq <= self._last_seq:
                 repeated = state.seq == self._last_seq
                 out = None
