@@ -109,7 +109,8 @@ def run_service(service: str, build: Callable[[Any, StackConfig, argparse.Namesp
         node = build(bus, config, args)
         if hasattr(node, "start"):
             node.start()
-        print(f"{service}: running as {config.ns}/{config.robot} ({config.gateway.mode})", flush=True)
+        clock = config.gateway.mode if config.gateway.backend == "sim" else f"{config.gateway.backend}, {config.gateway.mode}"
+        print(f"{service}: running as {config.ns}/{config.robot} ({clock})", flush=True)
         stop.wait()
         if hasattr(node, "stop"):
             node.stop()
