@@ -34,6 +34,8 @@ import msgspec  # noqa: E402
 import numpy as np  # noqa: E402
 from bench_stack import OtherLoad, Table, child_env, cpu_model, free_port, note, other_load_note, stop_pid, versions  # noqa: E402
 
+LOOPS = 3
+"""Passes of the recording in the throughput burst (the copies are byte-identical repeats to the diff)."""
 SCRIPT = """
 [[step]]
 at_seq = 500
@@ -239,8 +241,22 @@ def zenoh_throughput(source: Path, workdir: Path) -> dict:
         wait_alive(bus, {"recorder"})
         time.sleep(1.0)
         cpu0 = cpu_seconds(recorder.pid)
-        replayed = replay_process(procs, source, "--rate", "0", "--prefix", "bench")
-        time.sleep(1.0)
+        expected = LOOPS * plain["sent"]
+        done: list[int] = []
+
+        def poll() -> None:  # until the recorder says it has written every message
+            deadline = time.monotonic() + 300
+            while time.monotonic() < deadline:
+                for _, payload, ok in bus.get("lab/iiwa/recorder/control", payload=b'{"action": "status"}', timeout_s=2.0):
+                    if ok and json.loads(payload)["session_messages"] >= expected:
+                        done.append(time.time_ns())
+                        return
+                time.sleep(0.01)
+
+        poller = threading.Thread(target=poll, daemon=True)
+        poller.start()
+        replayed = replay_process(procs, source, "--rate", "0", "--prefix", "bench", "--loop", str(LOOPS))
+        poller.join(300)
         cpu1 = cpu_seconds(recorder.pid)
         stop_pid(recorder)
     finally:
@@ -251,12 +267,15 @@ def zenoh_throughput(source: Path, workdir: Path) -> dict:
     from services.playback.source import open_recording
 
     with open_recording(path) as rec:
-        span = rec.duration_s
+        first = rec.start_ns
         recorded = rec.message_count - sum(rec.channel_counts.get(c.id, 0) for c in rec.channels.values() if c.derived)
     report = diff(source, path, DiffOptions())
-    out["to_recorder"] = {"sent": replayed["sent"], "recorded": recorded, "span_s": span, "messages_per_s": recorded / span,
-                          "lost": replayed["sent"] - recorded, "unmatched": report["totals"]["unmatched_a"],
-                          "diff_equal": report["equal"], "recorder_cpu_s": cpu1 - cpu0, "speed_x": replayed["speed_x_realtime"]}
+    written_s = (done[0] - first) * 1e-9 if done else float("nan")
+    out["to_recorder"] = {"sent": replayed["sent"], "recorded": recorded, "written_s": written_s,
+                          "messages_per_s": recorded / written_s, "lost": replayed["sent"] - recorded,
+                          "unmatched": report["totals"]["unmatched_a"] + report["totals"]["unmatched_b"],
+                          "diff_equal": report["equal"], "recorder_cpu_s": cpu1 - cpu0,
+                          "replay_messages_per_s": replayed["sent"] / replayed["wall_s"]}
     out["plain_read"] = plain_read([source])
     return out
 
@@ -381,9 +400,11 @@ def print_results(r: dict) -> None:
     live = r.get("lockstep")
     if zt and live:
         rec = zt["to_recorder"]
-        t.row("behind a rate-0 replay over zenoh", f"{rec['messages_per_s']:,.0f} msg/s", "session at full lockstep speed",
+        t.row("behind a rate-0 replay, until written", f"{rec['messages_per_s']:,.0f} msg/s", "session at full lockstep speed",
               f"{live['messages_per_s']:,.0f} msg/s", f"{rec['messages_per_s'] / live['messages_per_s']:.1f}x")
-        t.row("  lost (sent - recorded)", f"{rec['lost']}", "unmatched in the diff", f"{rec['unmatched']}")
+        t.row("  lost (sent - recorded)", f"{rec['lost']} of {rec['sent']}", "unmatched in the diff", f"{rec['unmatched']}")
+        t.row("  recorder CPU per message", f"{rec['recorder_cpu_s'] / rec['recorded'] * 1e6:.1f} us",
+              "publisher rate (replay, rate 0)", f"{rec['replay_messages_per_s']:,.0f} msg/s")
         t.row("  same replay into a counting subscriber", f"{zt['to_subscriber']['messages_per_s']:,.0f} msg/s",
               "received / sent", f"{zt['to_subscriber']['received']}/{zt['to_subscriber']['sent']}")
     if live:
@@ -413,8 +434,8 @@ def print_results(r: dict) -> None:
         other_load_note(r1)
     d = r.get("diff")
     if d:
-        t = Table(f"4. Diff of two {d['identical']['duration_s']:.0f} s sessions ({d['steps']} steps)", "wall", "reference",
-                  "ratio")
+        t = Table(f"4. Diff of two {d['steps'] / 1000:.0f} s sessions ({d['steps']} steps at 1 kHz, recorded in "
+                  f"{d['identical']['duration_s']:.0f} s)", "wall", "reference", "ratio")
         for name in ("identical", "changed_gain"):
             x = d[name]
             t.row(f"diff ({name.replace('_', ' ')}, {x['messages']:,} msgs)", f"{x['wall_s']:.2f} s",

@@ -90,6 +90,8 @@ def register(command) -> None:
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                    help="progress bar on stderr (default: when stderr is a terminal)")
     p.add_argument("--force", action="store_true", help="replay onto the original keys even while a stack is alive there")
+    p.add_argument("--bus-mode", choices=["peer", "client"], default="peer",
+                   help="zenoh mode: peer sends straight to the subscribers (default), client through the router")
 
     p = command("rerun", cmd_rerun, "feed a recording's inputs of one service through its core offline; write a new recording")
     p.add_argument("file", metavar="FILE")
@@ -351,13 +353,46 @@ def cmd_replay(args: argparse.Namespace) -> int:
             replayer = Replayer(recording, None, options)  # a bad selection fails before connecting
         except RecordingError as exc:
             raise CliError(str(exc)) from None
-        with Client(args.endpoint, args.ns or "lab", args.robot or "iiwa", args.timeout) as client:
+        if args.bus_mode == "client":
+            with Client(args.endpoint, args.ns or "lab", args.robot or "iiwa", args.timeout) as client:
+                return _replay(args, recording, replayer, client)
+        with _PeerClient(args) as client:
             return _replay(args, recording, replayer, client)
+
+
+class _PeerClient:
+    """What the replay needs of ``Client`` (bus, keys, timeout), on a zenoh peer session: samples then go
+    straight to each subscriber instead of through the router (one hop less of latency and jitter)."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        from common.bus import BusError, ZenohBus
+        from common.config import BusConfig
+        from common.keys import Keys
+        from services.impctl.client import START_HINT, refused
+
+        self.keys = Keys(args.ns or "lab", args.robot or "iiwa")
+        self.timeout_s = args.timeout
+        if refused(args.endpoint):
+            raise CliError(f"cannot reach the zenoh router at {args.endpoint} (connection refused): {START_HINT}")
+        try:
+            self.bus = ZenohBus(BusConfig(endpoint=args.endpoint), mode="peer")
+        except BusError:
+            raise CliError(f"cannot reach the zenoh router at {args.endpoint}: {START_HINT}") from None
+
+    def __enter__(self) -> _PeerClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.bus.close()
 
 
 def _replay(args: argparse.Namespace, recording, replayer, client) -> int:
     options = replayer.options
     replayer.bind(client.bus)
+    if replayer.unsubscribed and not args.json:
+        print(f"impctl replay: nobody subscribes to {len(replayer.unsubscribed)} key(s) yet "
+              f"({', '.join(replayer.unsubscribed[:3])}{' ...' if len(replayer.unsubscribed) > 3 else ''})",
+              file=sys.stderr, flush=True)
     if not args.force:
         _refuse_live_targets(client, replayer)
     control_key = _control_key(recording.prefix or client.keys.prefix, options)
@@ -380,10 +415,11 @@ def _replay(args: argparse.Namespace, recording, replayer, client) -> int:
             signal.signal(sig, handler)
     if show:
         print(file=sys.stderr)
-    time.sleep(0.3)  # let zenoh hand the last reliable samples over before the session closes
+    time.sleep(0.5)  # let zenoh hand the last reliable samples over before the session closes
+    replayer.close()
     data = {"sent": result.sent, "loops": result.loops_done, "wall_s": result.wall_s, "recorded_s": result.recorded_s,
             "speed_x_realtime": result.speed, "timing_error_us": result.timing_error_us, "stopped": result.stopped,
-            "keys": result.keys}
+            "keys": result.keys, "unsubscribed": replayer.unsubscribed}
     if args.json:
         _print_json(data)
     else:

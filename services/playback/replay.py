@@ -106,6 +106,7 @@ class Replayer:
             check_key(key, "output key")
         self._load()
         self._publishers: dict = {}
+        self.unsubscribed: list[str] = []
         if bus is not None:
             self.bind(bus)
         self._pause = threading.Event()
@@ -167,9 +168,44 @@ class Replayer:
         self.payloads = payloads
 
     def bind(self, bus: Bus) -> None:
-        """Declare one reliable, blocking publisher per output key."""
+        """Declare one reliable, blocking publisher per output key.
+
+        On zenoh at rate 0 the publishers are not ``express``: zenoh batches the samples (several per
+        network message), which is what lets an as-fast-as-possible replay run well ahead of real time;
+        with a timing to keep, every sample leaves at once (``express``), as the stack's control keys do."""
         self.bus = bus
-        self._publishers = {topic: bus.publisher(out, control=True) for topic, out in self.key_map.items()}
+        session = getattr(bus, "session", None)
+        if session is None:
+            self._publishers = {topic: bus.publisher(out, control=True) for topic, out in self.key_map.items()}
+            return
+        import zenoh
+
+        self._declared = [session.declare_publisher(out, encoding=zenoh.Encoding.APPLICATION_JSON,
+                                                    congestion_control=zenoh.CongestionControl.BLOCK,
+                                                    reliability=zenoh.Reliability.RELIABLE, express=self.options.rate > 0)
+                          for out in self.key_map.values()]
+        self._publishers = {topic: pub.put for topic, pub in zip(self.key_map, self._declared, strict=True)}
+        self._wait_for_subscribers()
+
+    def _wait_for_subscribers(self, timeout_s: float = 2.0, grace_s: float = 0.25) -> None:
+        """Start only once zenoh knows where the samples go: a fresh session learns the subscribers' declarations
+        over some milliseconds, and whatever it publishes before that reaches nobody (measured: the first ~100
+        messages of a rate-0 replay). Keys that nobody subscribes to are listed in ``unsubscribed``."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not all(p.matching_status.matching for p in self._declared):
+            time.sleep(0.01)
+        self.unsubscribed = sorted(str(p.key_expr) for p in self._declared if not p.matching_status.matching)
+        time.sleep(grace_s)  # the declarations of the other subscribers of the same keys
+
+    def close(self) -> None:
+        """Undeclare the publishers (before the bus closes)."""
+        for pub in getattr(self, "_declared", []):
+            try:
+                pub.undeclare()
+            except Exception:  # the session may be closing already
+                pass
+        self._declared = []
+        self._publishers = {}
 
     @property
     def duration_ns(self) -> int:
