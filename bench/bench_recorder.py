@@ -309,7 +309,7 @@ def replay_timing(source: Path, workdir: Path, window_s: float) -> dict:
     try:
         procs.start("router")
         wait_router(procs.port)
-        bus = ZenohBus(BusConfig(endpoint=procs.endpoint), mode="client")
+        bus = ZenohBus(BusConfig(endpoint=procs.endpoint), mode="peer")  # replay (a peer) sends straight to it
         arrivals: list[int] = []
         lock = threading.Lock()
 
@@ -336,6 +336,16 @@ def replay_timing(source: Path, workdir: Path, window_s: float) -> dict:
                         "send_error": r1["timing_error_us"], "other_load_cores": other,
                         "inprocess_inter_error_median_us": float(np.median(local_inter)),
                         "inprocess_inter_error_p99_us": float(np.percentile(local_inter, 99))}
+        arrivals.clear()
+        spun = replay_process(procs, source, "--rate", "1", "--end", f"{window_s:g}", "--prefix", "bench", "--spin-ms", "1e6")
+        time.sleep(0.5)
+        a = np.asarray(arrivals[: len(log_times)], dtype=np.int64)
+        n = min(len(a), len(log_times))
+        inter = (np.diff(a[:n]) - np.diff(log_times[:n])) * 1e-3
+        out["rate1_spin"] = {"messages": int(n), "inter_error_median_us": float(np.median(np.abs(inter))),
+                             "inter_error_p99_us": float(np.percentile(np.abs(inter), 99)),
+                             "late_over_1ms_share": float(np.mean(np.abs(inter) > 1000.0)),
+                             "send_error": spun["timing_error_us"]}
         arrivals.clear()
         r0 = replay_process(procs, source, "--rate", "0", "--prefix", "bench")
         time.sleep(0.5)
@@ -423,6 +433,10 @@ def print_results(r: dict) -> None:
               f"{r1['inter_error_p99_us'] / max(r1['inprocess_inter_error_p99_us'], 1e-9):.2f}")
         t.row("rate 1: intervals off by more than 1 ms", f"{r1['late_over_1ms_share'] * 100:.2f} %",
               "send time error p99 (replayer)", f"{(r1['send_error'] or {}).get('p99_us', float('nan')):.0f} us")
+        spin = timing.get("rate1_spin")
+        if spin:
+            t.row("rate 1, never sleeping: inter error p99", f"{spin['inter_error_p99_us']:.0f} us",
+                  "intervals off by more than 1 ms", f"{spin['late_over_1ms_share'] * 100:.2f} %")
         t.row("rate 1: schedule error p99 (drift-free)", f"{r1['schedule_error_p99_us']:.0f} us", "messages received/sent",
               f"{r1['received']}/{r1['sent']}")
         r0 = timing["rate0"]

@@ -241,8 +241,10 @@ def test_replay_keeps_the_recorded_timing_scaled_by_rate_and_pauses(session):
         result = replayer.run()
     arrival = np.asarray([t for _, _, t in got.items])
     span = recorded[-1] * 1e-9 / 2.0
-    assert result.wall_s == pytest.approx(span, abs=0.03)  # paused time left out
-    assert arrival[-1] - arrival[0] == pytest.approx(span + 0.2, abs=0.05)  # the pause moved the rest
+    # Paused time is left out of the wall time; a stall of this busy machine may move the schedule on (re-anchor).
+    assert result.wall_s == pytest.approx(span, abs=0.1)
+    assert arrival[-1] - arrival[0] == pytest.approx(span + 0.2, abs=0.1)  # the pause moved the rest
+    assert 0.15 < arrival[-1] - arrival[0] - result.wall_s < 0.25
     before = arrival < arrival[0] + 0.04
     errors = np.diff(arrival[before]) - np.diff(recorded[: before.sum()]) * 1e-9 / 2.0
     assert np.median(np.abs(errors)) < 0.5e-3

@@ -87,6 +87,12 @@ def register(command) -> None:
     p.add_argument("--prefix", default="", metavar="P", help="put P/ in front of every key")
     p.add_argument("--no-queries", action="store_true", help="leave out recorded get payloads (confirmed inputs)")
     p.add_argument("--paused", action="store_true", help="start paused")
+    p.add_argument("--max-lag-ms", type=_positive_or_zero, default=5.0, metavar="MS",
+                   help="a message later than this moves the rest of the schedule on instead of the late ones being "
+                        "sent back to back (default %(default)s; 0: always catch up)")
+    p.add_argument("--spin-ms", type=_positive_or_zero, default=0.5, metavar="MS",
+                   help="spin (instead of sleeping) the last MS before each deadline (default %(default)s; a large "
+                        "value never sleeps: the tightest timing, at the cost of a busy core)")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                    help="progress bar on stderr (default: when stderr is a terminal)")
     p.add_argument("--force", action="store_true", help="replay onto the original keys even while a stack is alive there")
@@ -344,7 +350,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     try:
         options = ReplayOptions(rate=args.rate, loops=args.loop, start_s=args.start, end_s=args.end, keys=args.keys,
                                 exclude=args.exclude, remap=[parse_remap(r) for r in args.remap], prefix=args.prefix,
-                                queries=not args.no_queries, start_paused=args.paused)
+                                queries=not args.no_queries, start_paused=args.paused, spin_s=args.spin_ms * 1e-3,
+                                max_lag_s=args.max_lag_ms * 1e-3)
         recording = open_recording(args.file)
     except RecordingError as exc:
         raise CliError(str(exc)) from None
@@ -419,7 +426,7 @@ def _replay(args: argparse.Namespace, recording, replayer, client) -> int:
     replayer.close()
     data = {"sent": result.sent, "loops": result.loops_done, "wall_s": result.wall_s, "recorded_s": result.recorded_s,
             "speed_x_realtime": result.speed, "timing_error_us": result.timing_error_us, "stopped": result.stopped,
-            "keys": result.keys, "unsubscribed": replayer.unsubscribed}
+            "keys": result.keys, "unsubscribed": replayer.unsubscribed, "reanchored": result.reanchored}
     if args.json:
         _print_json(data)
     else:

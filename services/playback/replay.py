@@ -43,6 +43,9 @@ class ReplayOptions:
     queries: bool = True
     """Replay recorded get payloads (confirmed inputs) as puts on their key."""
     spin_s: float = 0.0005
+    max_lag_s: float = 0.005
+    """A message sent later than this moves the rest of the schedule on by its lateness (counted in the result),
+    instead of sending the late ones back to back: the intervals stay as recorded, the total runs longer."""
     start_paused: bool = False
 
 
@@ -58,6 +61,8 @@ class ReplayResult:
     timing_error_us: dict[str, float] | None
     """Send time minus scheduled time (rate > 0): median, p99, max [us]."""
     stopped: bool
+    reanchored: int = 0
+    """Times a late message moved the rest of the schedule on."""
 
     @property
     def speed(self) -> float:
@@ -113,9 +118,13 @@ class Replayer:
         self._resume = threading.Event()
         self._stop = threading.Event()
         self._paused_ns = 0
+        """How far the schedule has moved on: time paused, and lateness absorbed by re-anchoring."""
+        self._pause_total_ns = 0
         if options.start_paused:
             self.pause()
         self.sent = 0
+        self.reanchored = 0
+        """How often the schedule was moved on after a late message (see ``ReplayOptions.max_lag_s``)."""
         self.position_ns = 0
         """Log time (from the selection's start) of the last message sent."""
 
@@ -235,7 +244,9 @@ class Replayer:
         t0 = self.clock()
         while self._pause.is_set() and not self._stop.is_set():
             self._resume.wait(0.05)
-        self._paused_ns += self.clock() - t0
+        paused = self.clock() - t0
+        self._paused_ns += paused
+        self._pause_total_ns += paused
 
     def _wait_until(self, deadline_ns: int) -> bool:
         """Sleep, then spin, until ``deadline_ns`` (moved on by any pause); False when stopped meanwhile."""
@@ -272,9 +283,10 @@ class Replayer:
         period_ns = int(times[-1] + (np.median(np.diff(times)) if n > 1 else 0))
         loops_done = 0
         self._wait_while_paused()  # start paused: the clock starts on the first resume
-        self._paused_ns = 0
+        self._paused_ns = self._pause_total_ns = 0
         t0 = t_start = next_progress = self.clock()
         progress_ns = int(progress_period_s * 1e9)
+        max_lag_ns = int(o.max_lag_s * 1e9) if o.max_lag_s > 0 else 1 << 62
         while not self._stop.is_set() and (o.loops == 0 or loops_done < o.loops):
             base = t0 + loops_done * (int(period_ns / rate) if rate > 0 else 0)
             for i in range(n):
@@ -284,9 +296,13 @@ class Replayer:
                         break
                     sent_at = self.clock()
                     publishers[i](payloads[i])
+                    lateness = sent_at - deadline - self._paused_ns
                     if n_errors < len(errors):
-                        errors[n_errors] = sent_at - deadline - self._paused_ns
+                        errors[n_errors] = lateness
                         n_errors += 1
+                    if lateness > max_lag_ns:  # the process was held up: re-anchor rather than race to catch up
+                        self._paused_ns += lateness
+                        self.reanchored += 1
                 else:
                     if self._stop.is_set():
                         break
@@ -304,7 +320,7 @@ class Replayer:
                 loops_done += 1
                 continue
             break
-        wall_s = (self.clock() - t_start - self._paused_ns) * 1e-9
+        wall_s = (self.clock() - t_start - self._pause_total_ns) * 1e-9  # time spent paused left out
         if on_progress is not None:
             on_progress(self)
         self.errors_ns = errors[:n_errors] if errors is not None else None
@@ -314,4 +330,5 @@ class Replayer:
             timing = {"median_us": float(np.median(e)), "p99_us": float(np.percentile(e, 99)), "max_us": float(e.max()),
                       "n": int(n_errors)}
         return ReplayResult(sent=self.sent, loops_done=loops_done, wall_s=wall_s, recorded_s=period_ns * 1e-9,
-                            keys=dict(self.key_map), timing_error_us=timing, stopped=self._stop.is_set())
+                            keys=dict(self.key_map), timing_error_us=timing, stopped=self._stop.is_set(),
+                            reanchored=self.reanchored)
