@@ -136,6 +136,11 @@ def recorded_streams(path: Path) -> dict:
     return {k["key"]: {"messages": k["messages"], "missing": k["missing"]} for k in info["keys"] if k["stream"]}
 
 
+def _mkdir(path: Path) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
 # -- 1. recorder throughput ---------------------------------------------------------------------------
 
 
@@ -158,49 +163,67 @@ def core_throughput(source: Path, workdir: Path) -> dict:
             "plain_read": plain_read(core.paths)}
 
 
-def lockstep_session(workdir: Path, window_s: float) -> dict:
-    """Router, gateway, controller, a scripted participant and the recorder as processes, lockstep at full speed."""
+def lockstep_session(workdir: Path, window_s: float, record: bool = True) -> dict:
+    """Router, gateway, controller, a scripted participant (and the recorder) as processes, lockstep at full speed.
+
+    A client here keeps the newest state's seq, so the rate is also known without the recorder."""
     from common.bus import ZenohBus
     from common.config import BusConfig
 
     (workdir / "script.toml").write_text(SCRIPT)
     procs = Processes(workdir, {"gateway": {"lockstep_participants": ["scenario"]}})
     bus = None
+    last = [0, 0]  # seq, perf_counter_ns
+
+    def on_state(key: str, payload: bytes) -> None:
+        last[0], last[1] = int(payload[7:payload.index(b",", 7)]), time.perf_counter_ns()
+
     try:
         procs.start("router")
         wait_router(procs.port)
         bus = ZenohBus(BusConfig(endpoint=procs.endpoint), mode="client")
+        bus.subscribe("lab/iiwa/robot/state", on_state)
         procs.start("services.controller")
         procs.start("services.scenario", "--script", str(workdir / "script.toml"))
-        recorder = procs.start("services.recorder", "--out", str(workdir / "live"), "--session-id", "live")
-        wait_alive(bus, {"controller", "scenario", "recorder"})
+        recorder = procs.start("services.recorder", "--out", str(workdir / "live"), "--session-id", "live") if record else None
+        wait_alive(bus, {"controller", "scenario"} | ({"recorder"} if record else set()))
         time.sleep(1.0)
-        cpu0 = cpu_seconds(recorder.pid)
+        cpu0 = cpu_seconds(recorder.pid) if recorder else 0.0
         load = OtherLoad()
         t0 = time.monotonic()
         gateway = procs.start("services.gateway")
-        time.sleep(window_s)
+        time.sleep(1.0)
+        seq0, ns0 = last
+        time.sleep(max(window_s - 1.0, 0.5))
+        seq1, ns1 = last
         stop_pid(gateway)
         wall = time.monotonic() - t0
         other = load.cores()
         time.sleep(0.5)
-        cpu1 = cpu_seconds(recorder.pid)
-        stop_pid(recorder)
+        cpu1 = cpu_seconds(recorder.pid) if recorder else 0.0
+        if recorder:
+            stop_pid(recorder)
     finally:
         if bus is not None:
             bus.close()
         procs.stop()
+    watched = (seq1 - seq0) / ((ns1 - ns0) * 1e-9) if ns1 > ns0 else float("nan")
+    if not record:
+        return {"steps_per_s_watched": watched, "other_load_cores": other}
     (path,) = sorted((workdir / "live").glob("*.mcap"))
     from services.playback.source import open_recording
 
     with open_recording(path) as rec:
-        span = rec.duration_s
         messages = rec.message_count
         derived = sum(rec.channel_counts.get(c.id, 0) for c in rec.channels.values() if c.derived)
+        states = [c.id for c in rec.channels.values() if c.relative_key == "robot/state"]
+        state_times = [t for _, t, _, _ in rec.raw_messages(states)]
+    span = (state_times[-1] - state_times[0]) * 1e-9  # while the clock ran (the file opens before)
     streams = recorded_streams(path)
     steps = streams["robot/state"]["messages"]
     return {"file": str(path), "messages": messages - derived, "span_s": span, "messages_per_s": (messages - derived) / span,
-            "steps_per_s": steps / span, "missing": sum(s["missing"] or 0 for s in streams.values()),
+            "steps_per_s": (steps - 1) / span, "steps_per_s_watched": watched,
+            "missing": sum(s["missing"] or 0 for s in streams.values()),
             "recorder_cpu_share": (cpu1 - cpu0) / wall, "other_load_cores": other, "plain_read": plain_read([path])}
 
 
@@ -421,6 +444,11 @@ def print_results(r: dict) -> None:
         t.row("live lockstep session with the recorder", f"{live['steps_per_s']:,.0f} steps/s",
               "messages / s in the file", f"{live['messages_per_s']:,.0f} msg/s")
         t.row("  steps missing in the file", f"{live['missing']}", "recorder CPU share", f"{live['recorder_cpu_share']:.2f} core")
+        bare = r.get("lockstep_bare")
+        if bare:
+            t.row("  lockstep rate seen by a client", f"{live['steps_per_s_watched']:,.0f} steps/s",
+                  "same session without the recorder", f"{bare['steps_per_s_watched']:,.0f} steps/s",
+                  f"{live['steps_per_s_watched'] / bare['steps_per_s_watched']:.2f}")
         other_load_note(live)
     timing = r.get("replay")
     if timing:
@@ -487,6 +515,8 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench_recorder_") as tmp:
         workdir = Path(tmp)
         live = results["lockstep"] = attempt("lockstep session", lambda: lockstep_session(workdir, window))
+        results["lockstep_bare"] = attempt("lockstep session without the recorder",
+                                           lambda: lockstep_session(_mkdir(workdir / "bare"), window, record=False))
         source = Path(live["file"]) if live else None
         if source:
             results["core"] = attempt("core", lambda: core_throughput(source, workdir))
