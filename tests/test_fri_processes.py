@@ -149,7 +149,9 @@ def test_fri_session_walk_hold_spring_bad_datagrams_and_a_killed_controller(tmp_
     # The robot application's joint impedance gets some damping here: the gateway's fallback (zero overlay,
     # position following the measurement) leaves the holding to it, and the push below must not accelerate a
     # free arm whenever this machine stalls the controller for longer than the stale timeout.
-    stack, bus, watch, udp = start_fri_stack(tmp_path, 4, {"joint_damping_nm_s_rad": 2.0})
+    # auto_reenter: should this loaded machine stall a reply long enough to end commanding, the session comes back
+    # (and the gateway holds until resumed, which the end of this test handles).
+    stack, bus, watch, udp = start_fri_stack(tmp_path, 4, {"joint_damping_nm_s_rad": 2.0, "auto_reenter": True})
     try:
         t0 = time.monotonic()
         active = watch.wait(lambda s: s.fri.session_state == "COMMANDING_ACTIVE" and not s.holding, 30, "applying")
@@ -219,7 +221,14 @@ def test_fri_session_walk_hold_spring_bad_datagrams_and_a_killed_controller(tmp_
         assert any(e.code == "fri_stale_command" for e in watch.event_list())
         # The controller comes back: its torques ramp in again by themselves.
         stack.start("controller")
-        watch.wait(lambda s: not s.holding and s.fri.torque_ramp == 1.0, 30, "a restarted controller applied")
+        back = watch.wait(lambda s: (not s.holding and s.fri.torque_ramp == 1.0) or s.fri.hold_reason == "reentry", 30,
+                          "a restarted controller applied")
+        if back.fri.hold_reason == "reentry":
+            # The session was re-entered meanwhile (a stall during the controller's start-up): resume, as a person would.
+            from services.impctl.cli import main as impctl
+
+            assert impctl(["--endpoint", stack.endpoint, "resume", "--reason", "test"]) == 0
+            watch.wait(lambda s: not s.holding and s.fri.torque_ramp == 1.0, 30, "resumed after re-entry")
         print(f"\nwalk {walk_s:.2f} s, hold drift {drift * 1e3:.3f} mm, spring {deflection[1] * 1e3:.3f} mm "
               f"(spread {spread * 1e3:.3f} mm) vs "
               f"F/K {force / stiffness * 1e3:.1f} mm, fallback after {age_s * 1e3:.1f} ms")
@@ -299,14 +308,22 @@ def test_late_replies_end_commanding_and_reentry_holds_until_impctl_resume(tmp_p
         stack, bus, watch, _ = start_fri_stack(tmp_path, period_ms, {"auto_reenter": True, "joint_damping_nm_s_rad": 2.0},
                                                gateway_port=udp, mock_target=relay.port)
         watch.wait(lambda s: s.fri.session_state == "COMMANDING_ACTIVE" and not s.holding, 30, "applying")
-        time.sleep(0.5)
+        # A steady second of commanding first: on a loaded machine a stalled start can end it once by itself.
+        steady_cycles = int(1.0 / (period_ms * 1e-3))
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            window = watch.steps(steady_cycles)
+            if all(st.fri.session_state == "COMMANDING_ACTIVE" for st in window):
+                break
+            if watch.state().fri.hold_reason == "reentry":
+                assert impctl(["--endpoint", stack.endpoint, "resume", "--reason", "test"]) in (0, 1)
         relay.delay_s = 0.75 * period_ms * 1e-3  # after half the period: late
         late_from = watch.state().fri.robot_sequence_counter
         t0 = time.monotonic()
         left = watch.wait(lambda s: s.fri.session_state != "COMMANDING_ACTIVE", 10, "commanding ended")
         drop_s = time.monotonic() - t0
-        assert left.fri.quality in ("FAIR", "POOR") and left.fri.session_state == "MONITORING_WAIT"
-        abort = watch.event(lambda e: e.code == "fri_mock_state" and "commanding aborted" in e.message)
+        abort = watch.event(lambda e: e.code == "fri_mock_state" and "commanding aborted" in e.message and e.seq >= late_from)
+        assert left.fri.quality in ("FAIR", "POOR") and left.fri.session_state == "MONITORING_WAIT", abort.message
         assert "quality FAIR" in abort.message or "quality POOR" in abort.message
         ended = watch.event(lambda e: e.code == "fri_commanding_ended")
         drop_cycles = abort.seq - late_from

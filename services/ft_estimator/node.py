@@ -30,7 +30,7 @@ class FtEstimatorNode:
         self.ack = config.gateway.mode == "lockstep" and SOURCE in config.gateway.lockstep_participants
         self._lock = threading.Lock()
         self.steps = 0
-        self._put_wrench = bus.publisher(self.keys.ft_wrench)
+        self._put_wrench = bus.publisher(self.keys.ft_wrench, control=True)  # reliable: every step is recorded
         self._put_ack = bus.publisher(self.keys.clock_ack, control=True)
         bus.subscribe(self.keys.ft_zero, self._on_zero)
         bus.queryable(self.keys.ft_zero, self._on_zero_query)
