@@ -213,7 +213,9 @@ def test_fri_session_walk_hold_spring_bad_datagrams_and_a_killed_controller(tmp_
         after = watch.since(n2)
         fallback = next(s for s in after if s.fri.hold_reason == "stale_command")
         age_s = (fallback.seq - last_command) * period_s
-        assert 0.02 < age_s <= 0.02 + 2 * period_s
+        # The test sees the controller's commands on its own link: the gateway may have had its last one a step
+        # earlier (or never, when the kill caught it in flight), so the age it judged can be one period more.
+        assert 0.02 - period_s < age_s <= 0.02 + 2 * period_s
         later = [s for s in after if s.seq > fallback.seq]
         assert later and all(s.tau_commanded_nm == [0.0] * 7 for s in later)
         assert all(s.fri.q_commanded_sent_rad == s.q_rad for s in later[5:])
