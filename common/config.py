@@ -366,3 +366,28 @@ def load_config(path: str | Path | None = None, text: str | None = None) -> Stac
         raise ConfigError(f"{where}: {exc}") from None
     except msgspec.DecodeError as exc:
         raise ConfigError(f"{where}: not valid TOML: {exc}") from None
+
+
+def set_fields(data: dict, overrides: list[str]) -> None:
+    """Apply ``SECTION.FIELD=VALUE`` overrides (VALUE as JSON when it parses, else a string) to a config's
+    builtins (``msgspec.to_builtins(config)``), in place. Raises ``ConfigError`` naming the override for a
+    malformed one, an unknown section or an unknown field; the caller converts back (and so validates)."""
+    import json
+
+    for item in overrides:
+        name, sep, text = item.partition("=")
+        parts = name.strip().split(".")
+        if not sep or not all(parts):
+            raise ConfigError(f"--set {item!r}: expected SECTION.FIELD=VALUE, e.g. controller.stiffness_nullspace_nm_rad=5")
+        try:
+            value = json.loads(text)
+        except ValueError:
+            value = text
+        node = data
+        for part in parts[:-1]:
+            if not isinstance(node.get(part), dict):
+                raise ConfigError(f"--set {item!r}: the config has no section {part!r}")
+            node = node[part]
+        if parts[-1] not in node:
+            raise ConfigError(f"--set {item!r}: the config has no field {name.strip()!r}")
+        node[parts[-1]] = value

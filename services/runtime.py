@@ -19,7 +19,7 @@ from typing import Any
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-from common.config import ConfigError, StackConfig, load_config  # noqa: E402
+from common.config import ConfigError, StackConfig, load_config, set_fields  # noqa: E402
 from common.robot_model import ModelError  # noqa: E402
 
 
@@ -63,33 +63,13 @@ def session_config(args: argparse.Namespace) -> StackConfig:
     if changes or sets:
         # Round trip through validation so overrides obey the same rules as the file.
         data = msgspec.to_builtins(msgspec.structs.replace(config, **changes))
-        for item in sets:
-            _apply_set(data, item)
+        set_fields(data, sets)
         try:
             config = msgspec.convert(data, StackConfig)
         except (msgspec.ValidationError, ValueError) as exc:
             raise ConfigError(f"command-line overrides: {exc}") from None
     return config
 
-
-def _apply_set(data: dict[str, Any], item: str) -> None:
-    """``fri.controller_address=192.170.10.2`` into the config's builtins; the value is JSON when it parses."""
-    import json
-
-    path, sep, text = item.partition("=")
-    parts = path.strip().split(".")
-    if not sep or not all(parts):
-        raise ConfigError(f"--set {item!r}: expected SECTION.FIELD=VALUE (or FIELD=VALUE at the top level)")
-    try:
-        value = json.loads(text)
-    except ValueError:
-        value = text
-    node = data
-    for part in parts[:-1]:
-        if not isinstance(node.get(part), dict):
-            raise ConfigError(f"--set {item!r}: no config section {part!r}")
-        node = node[part]
-    node[parts[-1]] = value
 
 
 def run_service(service: str, build: Callable[[Any, StackConfig, argparse.Namespace], Any], argv: list[str] | None = None,

@@ -22,7 +22,7 @@ from typing import Any, Protocol
 import msgspec
 from mcap.writer import CompressionType, Writer
 
-from common.config import ConfigError, StackConfig, load_config
+from common.config import ConfigError, StackConfig, load_config, set_fields
 from services.playback.source import Recording, RecordingError, open_recording, session_config_json
 from services.recorder.metadata import SESSION_METADATA, package_versions, project_revision
 from services.recorder.schemas import MESSAGE_ENCODING, SCHEMA_ENCODING, message_schema
@@ -62,23 +62,10 @@ def load_adapter(service: str, config: StackConfig) -> Adapter:
 def apply_overrides(config_json: str, overrides: list[str]) -> StackConfig:
     """The session config with ``section.field=VALUE`` overrides (VALUE as JSON, else a string), validated."""
     data = json.loads(config_json)
-    for item in overrides:
-        name, sep, raw = item.partition("=")
-        if not sep or not name:
-            raise RecordingError(f"--set {item!r}: expected SECTION.FIELD=VALUE, e.g. controller.stiffness_nullspace_nm_rad=5")
-        try:
-            value = json.loads(raw)
-        except ValueError:
-            value = raw
-        node = data
-        parts = name.split(".")
-        for part in parts[:-1]:
-            if not isinstance(node.get(part), dict):
-                raise RecordingError(f"--set {item!r}: the config has no section {part!r}")
-            node = node[part]
-        if parts[-1] not in node:
-            raise RecordingError(f"--set {item!r}: the config has no field {name!r}")
-        node[parts[-1]] = value
+    try:
+        set_fields(data, overrides)
+    except ConfigError as exc:
+        raise RecordingError(str(exc)) from None
     try:
         return msgspec.convert(data, StackConfig)
     except msgspec.ValidationError as exc:
