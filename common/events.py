@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import logging
-from typing import Literal
+from typing import Literal, TypeVar
 
 from common.bus import Bus
-from common.codec import encode
+from common.codec import InvalidMessage, decode, encode
 from common.keys import Keys
-from common.messages import Event
+from common.messages import Event, Message
 
 log = logging.getLogger("events")
+M = TypeVar("M", bound=Message)
 
 
 class EventSink:
@@ -36,3 +37,12 @@ class EventSink:
     def publish(self, event: Event) -> None:
         getattr(log, "error" if event.level == "error" else event.level)("%s %s: %s", event.code, event.key, event.message)
         self._put(encode(event))
+
+    def decode(self, payload: bytes, message_type: type[M], key: str, consequence: str = "") -> M | None:
+        """``payload`` as a ``message_type``, or None after a ``rejected`` error event naming what was wrong
+        (and, when given, ``consequence``: what the node does about it)."""
+        try:
+            return decode(payload, message_type)
+        except InvalidMessage as exc:
+            self.emit("error", "rejected", f"{exc}; {consequence}" if consequence else str(exc), key=key)
+            return None

@@ -4,10 +4,10 @@
 - ``LocalBus``: synchronous, in one process, for composing several cores and for tests.
 """
 
-from common.bus.base import Bus, BusError, Publisher, key_matches
+from common.bus.base import Bus, BusError, Publisher, key_matches, serve_input
 from common.bus.local import LocalBus
 
-__all__ = ["Bus", "BusError", "LocalBus", "Publisher", "key_matches", "ZenohBus", "zenoh_config"]
+__all__ = ["Bus", "BusError", "LocalBus", "Publisher", "key_matches", "serve_input", "ZenohBus", "zenoh_config"]
 
 
 def __getattr__(name: str):

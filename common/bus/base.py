@@ -10,6 +10,9 @@ QueryHandler = Callable[[str, bytes | None], bytes]
 Publisher = Callable[[bytes], None]
 
 
+Submit = Callable[[str, bytes], "str | dict"]
+
+
 class BusError(RuntimeError):
     """The bus could not be opened or used (for example: the router is unreachable)."""
 
@@ -70,3 +73,25 @@ class Bus(ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def serve_input(bus: Bus, key: str, submit: Submit, read: Callable[[str], bytes] | None = None) -> None:
+    """Take an input on ``key`` by put, or by a get that carries it and waits for the answer.
+
+    ``submit(key, payload)`` validates and queues the input; it returns the reason it was rejected (a string)
+    or the reply (a dict). A put's answer is dropped (``submit`` reports rejections on ``events``); a get's is
+    its JSON reply, or an error reply with the reason. A get without a payload returns ``read(key)`` when
+    ``read`` is given, else submits the empty payload.
+    """
+    from common.codec import encode
+
+    def on_query(k: str, payload: bytes | None) -> bytes:
+        if not payload and read is not None:
+            return read(k)
+        result = submit(k, payload or b"")
+        if isinstance(result, str):
+            raise ValueError(result)
+        return encode(result)
+
+    bus.subscribe(key, submit)
+    bus.queryable(key, on_query)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import threading
 import time
 
-from common.bus import Bus
+from common.bus import Bus, serve_input
 from common.codec import InvalidMessage, decode, encode
 from common.config import StackConfig
 from common.events import EventSink
@@ -40,16 +40,14 @@ class ControllerNode:
             self.keys.wrench: WrenchCommand,
         }
         for key in self._inputs:
-            bus.subscribe(key, self._on_input)
-            bus.queryable(key, self._on_input_query)
+            # A get without payload reads the current value; with one it submits it and confirms (lockstep scripts
+            # wait for that before they go on).
+            serve_input(bus, key, self._submit, self._current)
         bus.subscribe(self.keys.state, self._on_state)
         bus.declare_token(self.keys.alive(SOURCE))
 
-    def _on_input(self, key: str, payload: bytes) -> None:
-        self._submit(key, payload)
-
-    def _submit(self, key: str, payload: bytes) -> list[str] | str:
-        """Decode, validate and queue an input; returns its warnings, or the reason it was rejected."""
+    def _submit(self, key: str, payload: bytes) -> dict | str:
+        """Decode, validate and queue an input; returns the reply with its warnings, or the reason it was rejected."""
         try:
             message = decode(payload, self._inputs[key])
             with self._lock:
@@ -60,26 +58,15 @@ class ControllerNode:
             return reason
         for warning in warnings:
             self.events.emit("warning", "saturated", warning, key=key, seq=message.seq)
-        return warnings
+        return {"accepted": True, "warnings": warnings}
 
-    def _on_input_query(self, key: str, payload: bytes | None) -> bytes:
-        """A get without payload reads the current value; with one it submits it and confirms.
-
-        The confirming form lets a client know its input is queued before it goes on (lockstep scripts).
-        """
-        if not payload:
-            with self._lock:
-                return encode(self.core.current(key.rsplit("/", 1)[-1]))
-        result = self._submit(key, payload)
-        if isinstance(result, str):
-            raise ValueError(result)
-        return encode({"accepted": True, "warnings": result})
+    def _current(self, key: str) -> bytes:
+        with self._lock:
+            return encode(self.core.current(key.rsplit("/", 1)[-1]))
 
     def _on_state(self, key: str, payload: bytes) -> None:
-        try:
-            state = decode(payload, RobotState)
-        except InvalidMessage as exc:
-            self.events.emit("error", "rejected", str(exc), key=key)
+        state = self.events.decode(payload, RobotState, key)
+        if state is None:
             return
         with self._lock:
             if self._last_command is not None and state.seq + RESTART_GAP < self._last_seq:

@@ -14,7 +14,7 @@ import socket
 import threading
 import time
 
-from common.bus import Bus
+from common.bus import Bus, serve_input
 from common.codec import InvalidMessage, decode, encode
 from common.config import StackConfig
 from common.events import EventSink
@@ -50,8 +50,8 @@ class FriMockNode:
         self._put_truth = bus.publisher(self.keys.sim_truth, control=True)
         self._put_status = bus.publisher(self.keys.fri_mock_status)
         bus.subscribe(self.keys.perturb, self._on_perturb)
-        bus.subscribe(self.keys.fri_mock_control, self._on_control)
-        bus.queryable(self.keys.fri_mock_control, self._on_control_query)
+        # A get without payload reads the emulator's status; with a request it answers whether it was done.
+        serve_input(bus, self.keys.fri_mock_control, self._control, self._status)
         bus.queryable(self.keys.key("fri_mock", "config"), lambda k, p: encode(self.cfg))
         bus.declare_token(self.keys.alive(SOURCE))
 
@@ -68,31 +68,24 @@ class FriMockNode:
         for warning in warnings:
             self.events.emit("warning", "saturated", warning, key=key)
 
-    def _control(self, key: str, payload: bytes) -> tuple[bool, str]:
+    def _control(self, key: str, payload: bytes) -> dict | str:
+        """A session request; the reply, or the reason it was refused."""
         try:
             control = decode(payload, FriMockControl)
         except InvalidMessage as exc:
             reason = f"{exc}; nothing was done"
             self.events.emit("error", "rejected", reason, key=key)
-            return False, reason
+            return reason
         with self._lock:
             ok, reason = self.core.request(control.action)
             events = self.core.drain_events()
         for event in events:
             self.events.publish(event)
-        return ok, reason
+        return {"accepted": True, "message": reason} if ok else reason
 
-    def _on_control(self, key: str, payload: bytes) -> None:
-        self._control(key, payload)
-
-    def _on_control_query(self, key: str, payload: bytes | None) -> bytes:
-        if not payload:
-            with self._lock:
-                return encode(self.core.status())
-        ok, reason = self._control(key, payload)
-        if not ok:
-            raise ValueError(reason)
-        return encode({"accepted": True, "message": reason})
+    def _status(self, key: str) -> bytes:
+        with self._lock:
+            return encode(self.core.status())
 
     # -- UDP --------------------------------------------------------------------------------------------
 

@@ -9,10 +9,9 @@ estimate, so a lockstep recording holds the estimate of every step.
 
 from __future__ import annotations
 
-import json
 import threading
 
-from common.bus import Bus
+from common.bus import Bus, serve_input
 from common.codec import InvalidMessage, decode, encode
 from common.config import StackConfig
 from common.events import EventSink
@@ -32,14 +31,14 @@ class FtEstimatorNode:
         self.steps = 0
         self._put_wrench = bus.publisher(self.keys.ft_wrench, control=True)  # reliable: every step is recorded
         self._put_ack = bus.publisher(self.keys.clock_ack, control=True)
-        bus.subscribe(self.keys.ft_zero, self._on_zero)
-        bus.queryable(self.keys.ft_zero, self._on_zero_query)
+        # A get with or without a request zeroes; the reply confirms it is queued (or says why not).
+        serve_input(bus, self.keys.ft_zero, self._submit)
         bus.queryable(self.keys.key("ft", "config"), lambda k, p: encode(config.ft))
         bus.subscribe(self.keys.state, self._on_state)
         bus.declare_token(self.keys.alive(SOURCE))
 
-    def _submit(self, key: str, payload: bytes) -> list[str] | str:
-        """Decode, validate and queue a bias reset; returns its warnings, or the reason it was rejected."""
+    def _submit(self, key: str, payload: bytes) -> dict | str:
+        """Decode, validate and queue a bias reset; returns the reply with its warnings, or the reason it was rejected."""
         try:
             request = decode(payload, FtZero) if payload else FtZero()
             with self._lock:
@@ -51,23 +50,11 @@ class FtEstimatorNode:
         for warning in warnings:
             self.events.emit("warning", "saturated" if "saturated" in warning else "ft_warning", warning, key=key,
                              seq=request.seq)
-        return warnings
-
-    def _on_zero(self, key: str, payload: bytes) -> None:
-        self._submit(key, payload)
-
-    def _on_zero_query(self, key: str, payload: bytes | None) -> bytes:
-        """A get with or without a request zeroes; the reply confirms it is queued (or says why not)."""
-        result = self._submit(key, payload or b"")
-        if isinstance(result, str):
-            raise ValueError(result)
-        return json.dumps({"accepted": True, "warnings": result}).encode()
+        return {"accepted": True, "warnings": warnings}
 
     def _on_state(self, key: str, payload: bytes) -> None:
-        try:
-            state = decode(payload, RobotState)
-        except InvalidMessage as exc:
-            self.events.emit("error", "rejected", str(exc), key=key)
+        state = self.events.decode(payload, RobotState, key)
+        if state is None:
             return
         try:
             with self._lock:

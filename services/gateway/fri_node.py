@@ -24,7 +24,7 @@ import sys
 import threading
 import time
 
-from common.bus import Bus
+from common.bus import Bus, serve_input
 from common.codec import InvalidMessage, decode, encode
 from common.config import StackConfig
 from common.events import EventSink
@@ -69,8 +69,7 @@ class FriGatewayNode:
         self._publisher: threading.Thread | None = None
         self._put_state = bus.publisher(self.keys.state, control=True)
         bus.subscribe(self.keys.command, self._on_command)
-        bus.subscribe(self.keys.gateway_resume, self._on_resume)
-        bus.queryable(self.keys.gateway_resume, self._on_resume_query)
+        serve_input(bus, self.keys.gateway_resume, self._resume)
         bus.queryable(self.keys.key("gateway", "config"), lambda k, p: encode(self.cfg))
         bus.declare_token(self.keys.alive(SOURCE))
 
@@ -90,34 +89,24 @@ class FriGatewayNode:
             self.events.publish(event)
 
     def _on_command(self, key: str, payload: bytes) -> None:
-        try:
-            command = decode(payload, JointTorqueCommand)
-        except InvalidMessage as exc:
-            self.events.emit("error", "rejected", f"{exc}; command ignored", key=key)
+        command = self.events.decode(payload, JointTorqueCommand, key, "command ignored")
+        if command is None:
             return
         with self._lock:
             self.core.submit_command(command, key)
 
-    def _resume(self, key: str, payload: bytes | None) -> tuple[bool, str]:
+    def _resume(self, key: str, payload: bytes) -> dict | str:
+        """Resume after a hold (an empty payload is a plain request); the reply, or the reason it was refused."""
         try:
             request = decode(payload, FriResume) if payload else FriResume()
         except InvalidMessage as exc:
             reason = f"{exc}; nothing was resumed"
             self.events.emit("error", "rejected", reason, key=key)
-            return False, reason
+            return reason
         with self._lock:
-            result = self.core.resume(request, key)
+            ok, message = self.core.resume(request, key)
         self._publish_events()
-        return result
-
-    def _on_resume(self, key: str, payload: bytes) -> None:
-        self._resume(key, payload)
-
-    def _on_resume_query(self, key: str, payload: bytes | None) -> bytes:
-        ok, message = self._resume(key, payload)
-        if not ok:
-            raise ValueError(message)
-        return encode({"accepted": True, "message": message})
+        return {"accepted": True, "message": message} if ok else message
 
     # -- UDP --------------------------------------------------------------------------------------------
 

@@ -55,10 +55,8 @@ class GatewayNode:
     # -- inputs -------------------------------------------------------------------------------------
 
     def _on_command(self, key: str, payload: bytes) -> None:
-        try:
-            command = decode(payload, JointTorqueCommand)
-        except InvalidMessage as exc:
-            self.events.emit("error", "rejected", f"{exc}; command ignored", key=key)
+        command = self.events.decode(payload, JointTorqueCommand, key, "command ignored")
+        if command is None:
             return
         with self._cond:
             if self._command is None or command.seq >= self._command.seq:
@@ -69,10 +67,8 @@ class GatewayNode:
                 self._cond.notify_all()
 
     def _on_ack(self, key: str, payload: bytes) -> None:
-        try:
-            ack = decode(payload, TickAck)
-        except InvalidMessage as exc:
-            self.events.emit("error", "rejected", str(exc), key=key)
+        ack = self.events.decode(payload, TickAck, key)
+        if ack is None:
             return
         with self._cond:
             if ack.seq == self.sim.seq:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import threading
 
-from common.bus import Bus
+from common.bus import Bus, serve_input
 from common.codec import InvalidMessage, decode, encode
 from common.config import StackConfig
 from common.events import EventSink
@@ -43,8 +43,7 @@ class TrajectoryNode:
             self.keys.trajectory_overlay: TrajectoryOverlay,
         }
         for key in self._inputs:
-            bus.subscribe(key, self._on_input)
-            bus.queryable(key, self._on_input_query)
+            serve_input(bus, key, self._submit, self._no_input)
         bus.queryable(self.keys.key("trajectory", "config"), lambda k, p: encode(config.trajectory))
         bus.queryable(self.keys.trajectory_status, lambda k, p: self._last_status or b"null")
         bus.subscribe(self.keys.reference, self._on_reference)
@@ -88,16 +87,8 @@ class TrajectoryNode:
         return {"accepted": True, "id": input_id, "warnings": warnings,
                 "duration_s": None if duration is None else float(duration)}
 
-    def _on_input(self, key: str, payload: bytes) -> None:
-        self._submit(key, payload)
-
-    def _on_input_query(self, key: str, payload: bytes | None) -> bytes:
-        if not payload:
-            raise ValueError(f"{key} takes an input: send a {self._inputs[key].__name__} as the payload")
-        result = self._submit(key, payload)
-        if isinstance(result, str):
-            raise ValueError(result)
-        return encode(result)
+    def _no_input(self, key: str) -> bytes:
+        raise ValueError(f"{key} takes an input: send a {self._inputs[key].__name__} as the payload")
 
     def _on_reference(self, key: str, payload: bytes) -> None:
         """A reference from anyone else while a goal runs: theirs wins, this goal stops writing."""
@@ -115,10 +106,8 @@ class TrajectoryNode:
     # -- the step -------------------------------------------------------------------------------
 
     def _on_state(self, key: str, payload: bytes) -> None:
-        try:
-            state = decode(payload, RobotState)
-        except InvalidMessage as exc:
-            self.events.emit("error", "rejected", str(exc), key=key)
+        state = self.events.decode(payload, RobotState, key)
+        if state is None:
             return
         with self._lock:
             if self._last_seq >= 0 and state.seq + RESTART_GAP < self._last_seq:
