@@ -19,9 +19,9 @@ from common.codec import InvalidMessage, decode, encode
 from common.config import StackConfig
 from common.events import EventSink
 from common.keys import Keys
-from common.messages import FriMockControl, Perturbation
+from common.messages import FriMockControl
 from services.fri_mock.core import SOURCE, MockController
-from services.gateway.sim_core import PerturbationRejected
+from services.gateway.node import take_perturbation
 
 STATUS_INTERVAL_NS = 250_000_000
 
@@ -58,15 +58,7 @@ class FriMockNode:
     # -- bus inputs -------------------------------------------------------------------------------------
 
     def _on_perturb(self, key: str, payload: bytes) -> None:
-        try:
-            perturbation = decode(payload, Perturbation)
-            with self._lock:
-                warnings = self.core.submit_perturbation(perturbation)
-        except (InvalidMessage, PerturbationRejected) as exc:
-            self.events.emit("error", "rejected", f"{exc}; nothing was applied", key=key)
-            return
-        for warning in warnings:
-            self.events.emit("warning", "saturated", warning, key=key)
+        take_perturbation(self.events, self._lock, self.core.submit_perturbation, key, payload)
 
     def _control(self, key: str, payload: bytes) -> dict | str:
         """A session request; the reply, or the reason it was refused."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -22,6 +23,20 @@ from common.keys import Keys
 from common.messages import JointTorqueCommand, Perturbation, TickAck
 from services.gateway.sim_core import SOURCE, PerturbationRejected, SimRobot
 from services.gateway.watchdog import CommandSupervisor
+
+
+def take_perturbation(events: EventSink, lock, submit: Callable[[Perturbation], list[str]], key: str, payload: bytes) -> None:
+    """A ``sim/perturb`` input for a simulated plant (this gateway's, or fri-mock's): applied under ``lock``,
+    saturations as warnings, anything invalid rejected with an error event."""
+    try:
+        perturbation = decode(payload, Perturbation)
+        with lock:
+            warnings = submit(perturbation)
+    except (InvalidMessage, PerturbationRejected) as exc:
+        events.emit("error", "rejected", f"{exc}; nothing was applied", key=key)
+        return
+    for warning in warnings:
+        events.emit("warning", "saturated", warning, key=key)
 
 
 class GatewayNode:
@@ -77,15 +92,7 @@ class GatewayNode:
                     self._try_step_locked()
 
     def _on_perturb(self, key: str, payload: bytes) -> None:
-        try:
-            perturbation = decode(payload, Perturbation)
-            with self._lock:
-                warnings = self.sim.submit_perturbation(perturbation)
-        except (InvalidMessage, PerturbationRejected) as exc:
-            self.events.emit("error", "rejected", f"{exc}; nothing was applied", key=key)
-            return
-        for warning in warnings:
-            self.events.emit("warning", "saturated", warning, key=key)
+        take_perturbation(self.events, self._lock, self.sim.submit_perturbation, key, payload)
 
     # -- lockstep -----------------------------------------------------------------------------------
 
