@@ -88,15 +88,35 @@ def _readme_zenoh_session(port: int) -> list[str]:
             if line.strip() and not line.startswith("#")]
 
 
+def _start_up(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, JsonLines]:
+    """``impctl up`` in the foreground with JSON lines on stdout, its state in ``tmp_path``."""
+    up = subprocess.Popen([sys.executable, "-m", "services.impctl", "up", *args, "--state-dir", str(tmp_path / "state"),
+                           "--json", "--no-echo"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                          env=_env())
+    return up, JsonLines(up)
+
+
+def _end_up(up: subprocess.Popen, lines: JsonLines, bus, pids: list[int]) -> None:
+    """Whatever a test left running: the client session, the launcher, any service (by PID)."""
+    if bus is not None:
+        bus.close()
+    if up.poll() is None:
+        up.kill()
+        up.wait(timeout=10)
+    lines.thread.join(timeout=5)
+    up.stdout.close()
+    up.stderr.close()
+    for pid in pids:
+        if _alive(pid):
+            os.kill(pid, signal.SIGKILL)
+
+
 @pytest.mark.slow
 def test_up_as_in_the_readme_zenoh_cli_goal_restart_and_ctrl_c(tmp_path):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     recordings = tmp_path / "recordings"
-    up = subprocess.Popen([sys.executable, "-m", "services.impctl", "up", "--port", str(port), "--state-dir",
-                           str(tmp_path / "state"), "--recordings", str(recordings), "--json", "--no-echo"],
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=_env())
-    lines = JsonLines(up)
+    up, lines = _start_up(tmp_path, "--port", str(port), "--recordings", str(recordings))
     pids: list[int] = []
     bus = None
     try:
@@ -165,17 +185,7 @@ def test_up_as_in_the_readme_zenoh_cli_goal_restart_and_ctrl_c(tmp_path):
         topics = {c.topic for c in summary.channels.values()}
         assert {"lab/iiwa/robot/state", "lab/iiwa/robot/command", "lab/iiwa/trajectory/goal"} <= topics
     finally:
-        if bus is not None:
-            bus.close()
-        if up.poll() is None:
-            up.kill()
-            up.wait(timeout=10)
-        lines.thread.join(timeout=5)
-        up.stdout.close()
-        up.stderr.close()
-        for pid in pids:
-            if _alive(pid):
-                os.kill(pid, signal.SIGKILL)
+        _end_up(up, lines, bus, pids)
 
 
 @pytest.mark.slow
@@ -255,11 +265,8 @@ services:
 def test_up_through_the_fri_path_against_fri_mock(tmp_path):
     port, fri_port = free_port(), _free_udp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    up = subprocess.Popen([sys.executable, "-m", "services.impctl", "up", "--robot", "fri-mock", "--port", str(port),
-                           "--fri-port", str(fri_port), "--state-dir", str(tmp_path / "state"), "--recordings",
-                           str(tmp_path / "rec"), "--json", "--no-echo"],
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=_env())
-    lines = JsonLines(up)
+    up, lines = _start_up(tmp_path, "--robot", "fri-mock", "--port", str(port), "--fri-port", str(fri_port),
+                          "--recordings", str(tmp_path / "rec"))
     pids: list[int] = []
     bus = None
     try:
@@ -289,17 +296,7 @@ def test_up_through_the_fri_path_against_fri_mock(tmp_path):
         time.sleep(0.5)
         assert not [pid for pid in pids if _alive(pid)]
     finally:
-        if bus is not None:
-            bus.close()
-        if up.poll() is None:
-            up.kill()
-            up.wait(timeout=10)
-        lines.thread.join(timeout=5)
-        up.stdout.close()
-        up.stderr.close()
-        for pid in pids:
-            if _alive(pid):
-                os.kill(pid, signal.SIGKILL)
+        _end_up(up, lines, bus, pids)
 
 
 def _free_udp_port() -> int:
