@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -38,6 +37,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import msgspec  # noqa: E402
 import numpy as np  # noqa: E402
+from bench_stack import child_env, free_port, stop_pid  # noqa: E402
 
 
 def stats(values_us) -> dict:
@@ -49,32 +49,6 @@ def stats(values_us) -> dict:
 
 def fmt(s: dict) -> str:
     return f"{s['median_us']:8.1f} / {s['p99_us']:8.1f} us (n={s['n']})"
-
-
-def child_env() -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    env.setdefault("IMP_LOG_LEVEL", "WARNING")
-    return env
-
-
-def stop_pid(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
-    if proc.poll() is not None:
-        return
-    try:
-        os.kill(proc.pid, signal.SIGTERM)
-        proc.wait(timeout_s)
-    except ProcessLookupError:
-        return
-    except subprocess.TimeoutExpired:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout_s)
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # -- 1. the core alone --------------------------------------------------------------------------------------

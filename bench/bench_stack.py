@@ -101,8 +101,9 @@ def spawn_helper(kind: str, fds: list[int]) -> subprocess.Popen:
                             stdout=subprocess.DEVNULL)
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A free TCP (or, with ``socket.SOCK_DGRAM``, UDP) port on loopback."""
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
