@@ -168,19 +168,20 @@ class Child:
         return self.proc.poll(), "exited"
 
 
-class Launcher:
-    def __init__(self, options: SimOptions, out: TextIO | None = None, err: TextIO | None = None) -> None:
-        self.o = options
+class Console:
+    """A launcher's own output: one-line messages, JSON lines with ``--json``, and on a terminal a status line
+    redrawn in place (cleared before anything else is printed)."""
+
+    name = "impctl"
+    """How its messages begin."""
+
+    def __init__(self, out: TextIO | None, err: TextIO | None, json_lines: bool) -> None:
         self.out = out or sys.stdout
         self.err = err or sys.stderr
-        self.children: list[Child] = []
-        self.stop_event = threading.Event()
+        self.json_lines = json_lines
         self._print_lock = threading.Lock()
-        self._tty = not options.json and hasattr(self.out, "isatty") and self.out.isatty()
+        self._tty = not json_lines and hasattr(self.out, "isatty") and self.out.isatty()
         self._line_drawn = False
-        self.bus = None
-
-    # -- output -------------------------------------------------------------------------------------
 
     def _clear_line(self) -> None:
         if self._line_drawn:
@@ -191,13 +192,13 @@ class Launcher:
     def say(self, text: str) -> None:
         with self._print_lock:
             self._clear_line()
-            if self.o.json:
+            if self.json_lines:
                 return
             print(text, file=self.out, flush=True)
 
     def emit(self, event: str, **data: Any) -> None:
         """A JSON line for ``--json`` (stdout holds nothing else then)."""
-        if self.o.json:
+        if self.json_lines:
             with self._print_lock:
                 print(json.dumps({"event": event, **data}), file=self.out, flush=True)
 
@@ -214,6 +215,25 @@ class Launcher:
                 self.out.flush()
             else:
                 print(text, file=self.out, flush=True)
+
+    def fail(self, exc: LaunchError) -> None:
+        """A start-up failure: its line, then the child's last lines indented."""
+        with self._print_lock:
+            self._clear_line()
+            print(f"{self.name}: {exc}", file=self.err, flush=True)
+            for line in exc.detail:
+                print(f"    {line}", file=self.err, flush=True)
+
+
+class Launcher(Console):
+    name = "impctl sim"
+
+    def __init__(self, options: SimOptions, out: TextIO | None = None, err: TextIO | None = None) -> None:
+        super().__init__(out, err, options.json)
+        self.o = options
+        self.children: list[Child] = []
+        self.stop_event = threading.Event()
+        self.bus = None
 
     # -- lifecycle ----------------------------------------------------------------------------------
 
@@ -340,11 +360,7 @@ class Launcher:
                      + ", ".join(f"{n} {p}" for n, p in pids.items()) + "; Ctrl-C to stop")
             self._monitor(keys)
         except LaunchError as exc:
-            with self._print_lock:
-                self._clear_line()
-                print(f"impctl sim: {exc}", file=self.err, flush=True)
-                for line in exc.detail:
-                    print(f"    {line}", file=self.err, flush=True)
+            self.fail(exc)
             code = 1
         except (BusError, OSError) as exc:
             with self._print_lock:

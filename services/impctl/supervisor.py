@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from services.impctl.compose import Deployment, ServiceSpec
-from services.impctl.launcher import ROOT, Child, LaunchError, _die_with_parent
+from services.impctl.launcher import ROOT, Child, Console, LaunchError, _die_with_parent
 
 STATE_FILE = "up.json"
 
@@ -61,39 +61,21 @@ class Running:
     history: list[dict] = field(default_factory=list)
 
 
-class Supervisor:
+class Supervisor(Console):
+    name = "impctl up"
+
     def __init__(self, deployment: Deployment, options: UpOptions, out: TextIO | None = None,
                  err: TextIO | None = None) -> None:
+        super().__init__(out, err, options.json)
         self.d, self.o = deployment, options
-        self.out, self.err = out or sys.stdout, err or sys.stderr
         self.services = {name: Running(deployment.services[name]) for name in deployment.order}
         self.stop_event = threading.Event()
         self.bus = None
-        self._lock = threading.Lock()
         self._logs: dict[str, Any] = {}
-        self._tty = not options.json and hasattr(self.out, "isatty") and self.out.isatty()
-        self._line_drawn = False
         self.state = "starting"
         self.started = time.monotonic()
 
     # -- output -------------------------------------------------------------------------------------
-
-    def say(self, text: str) -> None:
-        with self._lock:
-            self._clear_line()
-            if not self.o.json:
-                print(text, file=self.out, flush=True)
-
-    def emit(self, event: str, **data: Any) -> None:
-        if self.o.json:
-            with self._lock:
-                print(json.dumps({"event": event, **data}), file=self.out, flush=True)
-
-    def _clear_line(self) -> None:
-        if self._line_drawn:
-            self.out.write("\r\033[K")
-            self.out.flush()
-            self._line_drawn = False
 
     def _echo(self, name: str, line: str) -> None:
         log = self._logs.get(name)
@@ -104,9 +86,7 @@ class Supervisor:
             except (OSError, ValueError):
                 pass
         if self.o.echo:
-            with self._lock:
-                self._clear_line()
-                print(f"[{name}] {line}", file=self.err, flush=True)
+            self.echo(name, line)
 
     def _write_state(self) -> None:
         data = {
@@ -293,13 +273,8 @@ class Supervisor:
                 status = self.status(robot)
                 if self.o.json:
                     self.emit("status", **status)
-                elif self._tty:
-                    with self._lock:
-                        self.out.write("\r\033[K" + self._status_line(status)[: 200])
-                        self.out.flush()
-                        self._line_drawn = True
                 else:
-                    self.say(self._status_line(status))
+                    self.status_line(self._status_line(status)[:200] if self._tty else self._status_line(status))
             self.stop_event.wait(0.1)
 
     # -- stop ---------------------------------------------------------------------------------------
@@ -346,11 +321,7 @@ class Supervisor:
             self.monitor()
         except LaunchError as exc:
             self.state = "failed"
-            with self._lock:
-                self._clear_line()
-                print(f"impctl up: {exc}", file=self.err, flush=True)
-                for line in exc.detail:
-                    print(f"    {line}", file=self.err, flush=True)
+            self.fail(exc)
             code = 1
         except KeyboardInterrupt:
             pass  # a stop during start-up is a normal stop
@@ -359,7 +330,7 @@ class Supervisor:
             print(f"impctl up: {' '.join(str(exc).split()) or type(exc).__name__}", file=self.err, flush=True)
             code = 1
         finally:
-            with self._lock:
+            with self._print_lock:
                 self._clear_line()
             running = [n for n in reversed(self.d.order) if self.services[n].child is not None]
             if running:
