@@ -75,17 +75,17 @@ def interpolation_env(args: argparse.Namespace) -> dict[str, str]:
     return env
 
 
-def _check_robot_config(args: argparse.Namespace) -> Path:
+def _robot_config(args: argparse.Namespace):
+    """The robot config ``--robot`` names, loaded (so a bad one is refused before anything starts)."""
     from common.config import ConfigError, load_config
 
     path = Path(args.config_dir) / f"{args.robot}.toml"
     if not path.is_file():
         raise CliError(f"no robot config {path}: --robot {args.robot} needs it (see deploy/robots/)")
     try:
-        load_config(path)
+        return load_config(path)
     except ConfigError as exc:
         raise CliError(" ".join(str(exc).split())) from None
-    return path
 
 
 def _state_dir(args: argparse.Namespace) -> Path:
@@ -116,7 +116,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         deployment = load_compose(args.file, env, {args.robot, *args.profile})
     except ComposeError as exc:
         raise CliError(" ".join(str(exc).split())) from None
-    robot_config = _check_robot_config(args)
+    robot_config = _robot_config(args)
     state_dir = _state_dir(args)
     other = _running(state_dir)
     if other is not None:
@@ -127,9 +127,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                        f"or choose another port with --port")
     if args.detach:
         return _detach(args, state_dir)
-    from common.config import load_config
-
-    mode = args.mode or load_config(robot_config).gateway.mode
+    mode = args.mode or robot_config.gateway.mode
     options = UpOptions(prefix=f"{args.ns}/{args.name}", endpoint=env["IMP_ENDPOINT"], state_dir=state_dir,
                         duration_s=args.duration, start_timeout_s=args.start_timeout, json=args.json,
                         echo=not args.no_echo, description=f"{args.robot}, {mode}")
