@@ -258,6 +258,8 @@ class TrajectoryOverlay(Message, kw_only=True):
 
 
 TrajectoryState = Literal["idle", "moving", "settling", "done", "cancelled", "rejected", "timeout", "preempted"]
+TRAJECTORY_END_STATES: tuple[str, ...] = ("done", "cancelled", "rejected", "timeout", "preempted")
+"""The states a goal ends in."""
 
 
 class TrajectoryStatus(Message, kw_only=True):

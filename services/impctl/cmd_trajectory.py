@@ -17,11 +17,19 @@ from typing import Any
 import msgspec
 
 from common.codec import InvalidMessage, decode, encode
-from common.messages import Message, Pose, TrajectoryCancel, TrajectoryGoal, TrajectoryOverlay, TrajectoryStatus
+from common.messages import (
+    TRAJECTORY_END_STATES,
+    Message,
+    Pose,
+    TrajectoryCancel,
+    TrajectoryGoal,
+    TrajectoryOverlay,
+    TrajectoryStatus,
+)
 from services.impctl import build, render
 from services.impctl.errors import CliError
 
-TERMINAL = ("done", "cancelled", "rejected", "timeout", "preempted")
+TERMINAL = TRAJECTORY_END_STATES
 HINT = "start it with `impctl sim` (the trajectory service runs there)"
 
 
@@ -178,9 +186,9 @@ def goto(args: argparse.Namespace, client) -> int:
 
 def cancel_running(client) -> None:
     """Before a direct reference: stop the trajectory service writing the reference (if it runs)."""
-    replies = client.bus.get(client.keys.trajectory_cancel, payload=encode(TrajectoryCancel(source="impctl")),
-                             timeout_s=min(client.timeout_s, 1.0))
-    del replies  # no service, or nothing running: either way nobody else writes the reference now
+    # No service, or nothing running: either way nobody else writes the reference afterwards.
+    client.bus.get(client.keys.trajectory_cancel, payload=encode(TrajectoryCancel(source="impctl")),
+                   timeout_s=min(client.timeout_s, 1.0))
 
 
 def _overlay(args: argparse.Namespace, kind: str, **fields) -> int:

@@ -21,6 +21,7 @@ from common.codec import InvalidMessage, check_finite
 from common.config import TrajectoryParams
 from common.geometry import matrix_from_quat, orientation_error, quat_multiply, quat_normalize
 from common.messages import (
+    TRAJECTORY_END_STATES,
     Event,
     Pose,
     PoseReference,
@@ -37,7 +38,7 @@ from services.trajectory.reach import ReachChecker
 
 SOURCE = "trajectory"
 Input = TrajectoryGoal | TrajectoryCancel | TrajectoryOverlay
-TERMINAL = ("done", "cancelled", "rejected", "timeout", "preempted")
+TERMINAL = TRAJECTORY_END_STATES
 
 
 class Rejected(ValueError):

@@ -19,7 +19,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.geometry import cross3, quat_exp, quat_log, quat_multiply, quat_normalize, skew
+from common.geometry import (
+    cross3,
+    matrix_from_quat,
+    quat_conjugate,
+    quat_exp,
+    quat_log,
+    quat_multiply,
+    quat_normalize,
+    skew,
+)
 from services.trajectory.profiles import JerkLimited, Still, Trapezoid
 
 _EPS_M = 1e-9
@@ -102,7 +111,7 @@ class CartesianPlan:
         a0, dw0 = np.asarray(accel0[:3], float), np.asarray(accel0[3:], float)
         delta = self.p_goal - self.p0
         self.length_m = float(np.linalg.norm(delta))
-        rot = quat_log(quat_multiply(q_goal, _conj(self.q0)))  # shortest path, base-frame axis
+        rot = quat_log(quat_multiply(q_goal, quat_conjugate(self.q0)))  # shortest path, base-frame axis
         self.angle_rad = float(np.linalg.norm(rot))
         self.q_goal = quat_normalize(quat_multiply(quat_exp(rot), self.q0))  # the same orientation, sign of the path
         self.T = _frame(_direction(delta, v0, _EPS_M), v0, a0, _EPS_M)
@@ -207,7 +216,7 @@ class CartesianPlan:
         n = R[0]
         q_cross = quat_exp(rho)
         quat = quat_normalize(quat_multiply(q_cross, quat_multiply(quat_exp(n * xr[0]), self.q0)))
-        rot_cross = _rotation(q_cross)
+        rot_cross = matrix_from_quat(q_cross)
         omega_path = rot_cross @ n * vr[0]
         omega_cross = _left_jacobian(rho) @ (vr[1:] @ R[1:])
         omega = omega_cross + omega_path
@@ -227,13 +236,3 @@ def _brake_distance(speed: float, accel_max: float, jerk_max: float | None) -> f
     if speed * jerk_max >= accel_max * accel_max:
         return 0.5 * speed * (speed / accel_max + accel_max / jerk_max)
     return speed * math.sqrt(speed / jerk_max)
-
-
-def _conj(q: np.ndarray) -> np.ndarray:
-    return np.array([q[0], -q[1], -q[2], -q[3]])
-
-
-def _rotation(q: np.ndarray) -> np.ndarray:
-    from common.geometry import matrix_from_quat
-
-    return matrix_from_quat(q)

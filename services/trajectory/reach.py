@@ -13,7 +13,7 @@ import numpy as np
 import pinocchio as pin
 
 from common.bounds import WORKSPACE_CENTRE_BASE_M, WORKSPACE_RADIUS_M
-from common.geometry import matrix_from_quat, orientation_error
+from common.geometry import orientation_error, quat_from_matrix, quat_normalize
 from common.robot_model import POSITION_LIMIT_RAD, TCP_SITE
 
 #: Solutions must keep this far from the joint limits [rad] (2 degrees).
@@ -51,12 +51,12 @@ class ReachChecker:
     def solve(self, position_m: np.ndarray, quat_wxyz: np.ndarray, q_seed: np.ndarray) -> tuple[np.ndarray | None, float]:
         """Joint angles reaching the pose within the limits (or None) and the Jacobian's smallest singular value."""
         q = np.clip(np.asarray(q_seed, float), self.q_low, self.q_high)
-        R_goal = matrix_from_quat(quat_wxyz)
+        q_goal = quat_normalize(quat_wxyz)
         lam2 = self.damping ** 2
         for _ in range(self.max_iterations):
             p, R, J = self._pose_jacobian(q)
             err_p = position_m - p
-            err_r = orientation_error(_quat(R_goal), _quat(R))  # rotates the current onto the goal
+            err_r = orientation_error(q_goal, quat_from_matrix(R))  # rotates the current onto the goal
             if np.linalg.norm(err_p) < _POSITION_TOL_M and np.linalg.norm(err_r) < _ROTATION_TOL_RAD:
                 sigma = np.linalg.svd(J, compute_uv=False)
                 return q, float(sigma[-1])
@@ -97,9 +97,3 @@ class ReachChecker:
                 f"the path passes near a singularity: smallest Jacobian singular value {report.min_singular_value:.3g} "
                 f"(warning below {sigma_warning:g}) at {worst_fraction:.0%} of the path")
         return report
-
-
-def _quat(R: np.ndarray) -> np.ndarray:
-    from common.geometry import quat_from_matrix
-
-    return quat_from_matrix(R)
