@@ -39,7 +39,8 @@ from common.messages import (
 )
 from common.robot_model import TORQUE_LIMIT_NM
 from services.controller.filters import LowPass, PoseLowPass
-from services.controller.law import Gains, ImpedanceLaw
+from services.controller.fast_law import FastImpedanceLaw
+from services.controller.law import Gains
 from services.controller.safety import TorqueGuard
 
 SOURCE = "controller"
@@ -117,21 +118,45 @@ class ImpedanceController:
     """Cartesian impedance controller core: ``submit`` inputs, ``step`` on every robot state."""
 
     def __init__(self, pin_model, params: ControllerParams | None = None) -> None:
-        self.law = ImpedanceLaw(pin_model)
+        self.law = FastImpedanceLaw(pin_model)
         self.params = params or ControllerParams()
         self.guard = TorqueGuard(TORQUE_LIMIT_NM)
         self._pending: list[Input] = []
         self._reference: PoseReference | None = None
-        self._wrench = WrenchCommand(wrench=[0.0] * 6)
+        self._set_wrench(WrenchCommand(wrench=[0.0] * 6))
         self._started = False
         self._last_stamp_ns: int | None = None
         p = self.params
-        self._stiffness = LowPass(np.r_[p.stiffness_translational_n_m, p.stiffness_rotational_nm_rad])
-        self._damping = LowPass(np.r_[p.damping_factor_translational, p.damping_factor_rotational])
-        self._stiffness_ns = LowPass(np.array([p.stiffness_nullspace_nm_rad, p.damping_factor_nullspace]))
+        # Stiffness (6), damping factors (6) and nullspace stiffness and damping factor (2) share one time
+        # constant: one filter over the 14 values, read through the views below.
+        self._gain_filter = LowPass(np.r_[p.stiffness_translational_n_m, p.stiffness_rotational_nm_rad,
+                                          p.damping_factor_translational, p.damping_factor_rotational,
+                                          p.stiffness_nullspace_nm_rad, p.damping_factor_nullspace])
+        self._stiffness = self._gain_filter.value[0:6]
+        self._damping = self._gain_filter.value[6:12]
+        self._stiffness_ns = self._gain_filter.value[12:14]
         self._wrench_filter = LowPass(np.zeros(6))
         self._ref_filter = PoseLowPass(np.zeros(3), np.array([1.0, 0, 0, 0]))
         self._nullspace_filter = LowPass(np.zeros(self.law.nv))
+        self._retarget()
+
+    def _retarget(self) -> None:
+        """The filters' targets as arrays, built when the configuration changes rather than every step."""
+        p = self.params
+        self._gain_target = _vec(p.stiffness_translational_n_m + p.stiffness_rotational_nm_rad
+                                 + p.damping_factor_translational + p.damping_factor_rotational
+                                 + [p.stiffness_nullspace_nm_rad, p.damping_factor_nullspace])
+        self._nullspace_target = None if p.nullspace_target_rad is None else _vec(p.nullspace_target_rad)
+
+    def _set_reference(self, ref: PoseReference) -> None:
+        self._reference = ref
+        self._ref_position = _vec(ref.pose_base.position_m)
+        self._ref_quat = _vec(ref.pose_base.quat_wxyz)
+        self._ref_twist = None if ref.twist_base is None else _vec(ref.twist_base)
+
+    def _set_wrench(self, cmd: WrenchCommand) -> None:
+        self._wrench = cmd
+        self._wrench_target = _vec(cmd.wrench)
 
     def restart(self) -> None:
         """The robot's clock started again (a restarted gateway): the next state is a new bumpless start.
@@ -143,7 +168,7 @@ class ImpedanceController:
         self._started = False
         self._last_stamp_ns = None
         self._reference = None
-        self._wrench = WrenchCommand(wrench=[0.0] * 6)
+        self._set_wrench(WrenchCommand(wrench=[0.0] * 6))
         self._wrench_filter.value[:] = 0.0
         self._pending = [msgspec.structs.replace(m, seq=0) for m in self._pending if isinstance(m, ControllerConfig)]
 
@@ -189,22 +214,24 @@ class ImpedanceController:
                     if (value := getattr(message, name)) is not None
                 }
                 self.params = msgspec.structs.replace(self.params, **changes)
+                self._retarget()
             case PoseReference():
-                self._reference = message
+                self._set_reference(message)
             case WrenchCommand():
-                self._wrench = message
+                self._set_wrench(message)
 
     # -- the control step -----------------------------------------------------------------------
 
     def step(self, state: RobotState) -> StepResult:
         events: list[Event] = []
-        still_pending = []
-        for message in self._pending:
-            if message.seq < state.seq or message.seq == 0:
-                self._apply(message)
-            else:
-                still_pending.append(message)
-        self._pending = still_pending
+        if self._pending:
+            still_pending = []
+            for message in self._pending:
+                if message.seq < state.seq or message.seq == 0:
+                    self._apply(message)
+                else:
+                    still_pending.append(message)
+            self._pending = still_pending
 
         q = _vec(state.q_rad)
         dq = _vec(state.dq_rad_s)
@@ -218,7 +245,7 @@ class ImpedanceController:
         if not self._started:
             position, quat = self.law.tcp_pose(q)
             if self._reference is None:
-                self._reference = PoseReference(pose_base=Pose(position.tolist(), quat.tolist()), source=SOURCE)
+                self._set_reference(PoseReference(pose_base=Pose(position.tolist(), quat.tolist()), source=SOURCE))
             self._ref_filter.reset(position, quat)
             self._nullspace_filter.value[:] = q if p.nullspace_target_rad is None else p.nullspace_target_rad
             self.guard.reset()
@@ -227,34 +254,33 @@ class ImpedanceController:
                                 seq=state.seq, stamp_ns=state.stamp_ns, source=SOURCE))
 
         # Filters toward the targets, with the measured dt.
-        ref = self._reference
-        if ref.twist_base is None:
-            self._ref_filter.step(_vec(ref.pose_base.position_m), _vec(ref.pose_base.quat_wxyz), p.reference_filter_s, dt)
+        twist = self._ref_twist
+        if twist is None:
+            self._ref_filter.step(self._ref_position, self._ref_quat, p.reference_filter_s, dt)
         else:
             # A reference with a twist is a trajectory sample, smooth already: filtering it would only add lag.
-            self._ref_filter.reset(_vec(ref.pose_base.position_m), _vec(ref.pose_base.quat_wxyz))
-        K = self._stiffness.step(_vec(p.stiffness_translational_n_m + p.stiffness_rotational_nm_rad), p.stiffness_filter_s, dt)
-        Z = self._damping.step(_vec(p.damping_factor_translational + p.damping_factor_rotational), p.stiffness_filter_s, dt)
-        Kn, Zn = self._stiffness_ns.step(
-            np.array([p.stiffness_nullspace_nm_rad, p.damping_factor_nullspace]), p.stiffness_filter_s, dt
-        )
-        if p.nullspace_target_rad is not None:
-            qn = self._nullspace_filter.step(_vec(p.nullspace_target_rad), p.nullspace_filter_s, dt)
+            self._ref_filter.reset(self._ref_position, self._ref_quat)
+        self._gain_filter.step(self._gain_target, p.stiffness_filter_s, dt)
+        K, Z = self._stiffness, self._damping
+        Kn, Zn = self._stiffness_ns.tolist()
+        if self._nullspace_target is not None:
+            qn = self._nullspace_filter.step(self._nullspace_target, p.nullspace_filter_s, dt)
         else:
             qn = self._nullspace_filter.value
-        wrench_target = _vec(self._wrench.wrench)
+        wrench_target = self._wrench_target
         if self._wrench.frame == "tool":
             # Fixed in the tool: re-expressed in the base every step (same point, the TCP, so only R).
             R = matrix_from_quat(quat_normalize(state.pose_tool_base.quat_wxyz))
             wrench_target = np.concatenate((R @ wrench_target[:3], R @ wrench_target[3:]))
         # Filtered in the base frame, so a change of frame never makes the wrench jump.
-        wrench_base = self._wrench_filter.step(wrench_target, p.wrench_filter_s, dt).copy()
+        wrench_base = self._wrench_filter.step(wrench_target, p.wrench_filter_s, dt)
 
+        # The gains of this step (views of the filter states: read by the law before the next step moves them).
         gains = Gains(
-            stiffness=K.copy(),
-            damping_factor=Z.copy(),
-            stiffness_nullspace=float(Kn),
-            damping_factor_nullspace=float(Zn),
+            stiffness=K,
+            damping_factor=Z,
+            stiffness_nullspace=Kn,
+            damping_factor_nullspace=Zn,
             damping_nullspace_min=p.damping_nullspace_min_nm_s_rad,
             damping_design=p.damping_design,
             nullspace_projector=p.nullspace_projector,
@@ -263,7 +289,6 @@ class ImpedanceController:
             error_clamp_translational_m=p.error_clamp_translational_m,
             error_clamp_rotational_rad=p.error_clamp_rotational_rad,
         )
-        twist = None if ref.twist_base is None else _vec(ref.twist_base)
         out = self.law.compute(q, dq, self._ref_filter.position_m, self._ref_filter.quat_wxyz, twist,
                                wrench_base, qn, gains)
         guarded = self.guard.apply(out.tau_nm, p.torque_rate_limit_nm_s, dt, out.tau_gravity_nm)
@@ -278,7 +303,7 @@ class ImpedanceController:
             reference_base=Pose(self._ref_filter.position_m.tolist(), self._ref_filter.quat_wxyz.tolist()),
             stiffness_effective=K.tolist(),
             damping_effective=out.damping_diag.tolist(),
-            stiffness_nullspace_effective=float(Kn),
+            stiffness_nullspace_effective=Kn,
             wrench_commanded_base=wrench_base.tolist(),
             tau_nm=tau,
             rate_limited=guarded.rate_limited,

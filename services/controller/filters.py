@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 from common.geometry import slerp
+from services.controller import kernel
 
 
 def blend(tau_s: float, dt_s: float) -> float:
@@ -26,9 +27,13 @@ class LowPass:
 
     def __init__(self, initial: np.ndarray) -> None:
         self.value = np.array(initial, dtype=float)
+        self._delta = np.empty_like(self.value)
 
     def step(self, target: np.ndarray, tau_s: float, dt_s: float) -> np.ndarray:
-        self.value += blend(tau_s, dt_s) * (target - self.value)
+        # value += blend * (target - value), in place: no temporaries on the control path.
+        delta = np.subtract(target, self.value, out=self._delta)
+        delta *= blend(tau_s, dt_s)
+        self.value += delta
         return self.value
 
 
@@ -49,4 +54,7 @@ class PoseLowPass:
         if a >= 1.0:
             self.quat_wxyz[:] = quat_wxyz
         elif a > 0.0:
-            self.quat_wxyz[:] = slerp(self.quat_wxyz, quat_wxyz, a)
+            if kernel.COMPILED:  # the same slerp, compiled (tests/test_fast_law.py compares the two)
+                kernel.slerp_into(self.quat_wxyz, quat_wxyz, a, self.quat_wxyz)
+            else:
+                self.quat_wxyz[:] = slerp(self.quat_wxyz, quat_wxyz, a)

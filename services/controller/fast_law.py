@@ -1,0 +1,126 @@
+"""The impedance law at its compute floor: Pinocchio for the model terms, one compiled kernel for the rest.
+
+``FastImpedanceLaw.compute`` takes the same arguments and returns the same ``LawOutput`` as the reference
+``ImpedanceLaw.compute`` (``services/controller/law.py``), equal to it to rounding (tests/test_fast_law.py).
+Per call it makes only the Pinocchio calls the options need (Jacobian, ``M^-1``, ``g``, ``C dq + g``) and
+one kernel call (``services/controller/kernel.py``) that writes into a preallocated buffer.
+
+A compiled path must never silently differ: at construction the kernel is checked against the reference
+on fixed states covering every option, and a mismatch raises ``KernelMismatch``. Without numba the law
+falls back to the reference formulation and logs a warning once.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pinocchio as pin
+
+from services.controller import kernel
+from services.controller.law import Gains, ImpedanceLaw, LawOutput
+
+log = logging.getLogger(__name__)
+
+#: Largest difference to the reference accepted by the construction check, relative to the torque's scale.
+SELF_CHECK_RTOL = 1e-9
+
+
+class KernelMismatch(RuntimeError):
+    """The compiled law does not reproduce the reference formulation."""
+
+
+class FastImpedanceLaw(ImpedanceLaw):
+    """``ImpedanceLaw`` with ``compute`` done by the compiled kernel (or, without numba, by the reference)."""
+
+    def __init__(self, model: pin.Model, *, self_check: bool = True) -> None:
+        super().__init__(model)
+        self.compiled = kernel.COMPILED
+        if not self.compiled:
+            log.warning("numba is not installed: the controller runs the reference impedance law (about 10x slower)")
+        self._out = np.empty(kernel.OUT_SIZE)
+        self._scalars = np.empty(kernel.N_SCALARS)
+        self._scalars[kernel.SCALAR_EPS] = self.SINGULAR_EPS
+        self._zero6 = np.zeros(6)
+        self._zero_nv = np.zeros(self.nv)
+        self._zero_nn = np.zeros((self.nv, self.nv))
+        if self.compiled and self_check:
+            self.check_against_reference()
+
+    def compute(
+        self,
+        q: np.ndarray,
+        dq: np.ndarray,
+        position_ref_base_m: np.ndarray,
+        quat_ref_base_wxyz: np.ndarray,
+        twist_ref_base: np.ndarray | None,
+        wrench_cmd_base: np.ndarray,
+        q_nullspace_rad: np.ndarray,
+        gains: Gains,
+    ) -> LawOutput:
+        if not self.compiled:
+            return super().compute(q, dq, position_ref_base_m, quat_ref_base_wxyz, twist_ref_base, wrench_cmd_base,
+                                   q_nullspace_rad, gains)
+        model, data = self.model, self.data
+        inertia = gains.damping_design == "inertia"
+        dynamic = gains.nullspace_projector == "dynamic"
+        # Model terms, each computed only when an option reads it. computeMinverse runs first: it refills the
+        # joint Jacobians, which computeJointJacobians then leaves exactly as the reference law sees them.
+        Minv = pin.computeMinverse(model, data, q) if inertia or dynamic else self._zero_nn
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacement(model, data, self.frame_id)
+        J = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
+        oMf = data.oMf[self.frame_id]
+        g = None
+        nle = self._zero_nv
+        if gains.coriolis or gains.gravity:
+            g = pin.computeGeneralizedGravity(model, data, q).copy()
+            if gains.coriolis:
+                nle = pin.nonLinearEffects(model, data, q, dq)
+        s = self._scalars
+        s[kernel.SCALAR_KN] = gains.stiffness_nullspace
+        s[kernel.SCALAR_ZN] = gains.damping_factor_nullspace
+        s[kernel.SCALAR_DN_MIN] = gains.damping_nullspace_min
+        s[kernel.SCALAR_CLAMP_T] = gains.error_clamp_translational_m
+        s[kernel.SCALAR_CLAMP_R] = gains.error_clamp_rotational_rad
+        has_twist = twist_ref_base is not None
+        kernel.impedance_torque(
+            J, Minv, nle, self._zero_nv if g is None else g, oMf.translation, oMf.rotation, q, dq,
+            position_ref_base_m, quat_ref_base_wxyz, twist_ref_base if has_twist else self._zero6, wrench_cmd_base,
+            q_nullspace_rad, gains.stiffness, gains.damping_factor, s, inertia, dynamic, gains.coriolis, has_twist,
+            self._out,
+        )
+        out = self._out.copy()  # the caller keeps the output: fresh arrays, the buffer is reused next call
+        return LawOutput(
+            out[0:7], out[7:10], out[10:14], out[14:20], out[20:26], out[26:32], g if gains.gravity else None
+        )
+
+    # -- the construction check -------------------------------------------------------------------
+
+    def check_against_reference(self) -> float:
+        """Compare with the reference on fixed states for every option; raise ``KernelMismatch`` if they differ.
+
+        Returns the largest relative difference seen."""
+        reference = ImpedanceLaw(self.model)
+        rng = np.random.default_rng(20260)
+        worst = 0.0
+        for design in ("inertia", "unit_mass"):
+            for projector in ("dynamic", "static"):
+                for coriolis, gravity in ((True, False), (False, True)):
+                    q = rng.uniform(-1.5, 1.5, self.nv)
+                    dq = rng.uniform(-1.0, 1.0, self.nv)
+                    position, quat = reference.tcp_pose(q + rng.uniform(-0.1, 0.1, self.nv))
+                    gains = Gains(np.array([500.0, 400.0, 300.0, 50.0, 40.0, 30.0]), np.full(6, 0.8), 10.0, 0.9, 2.0,
+                                  design, projector, coriolis, gravity, 0.1, 0.5)
+                    args = (q, dq, position, quat, rng.uniform(-0.1, 0.1, 6), rng.uniform(-5.0, 5.0, 6),
+                            q + 0.1, gains)
+                    fast, ref = self.compute(*args), reference.compute(*args)
+                    scale = 1.0 + float(np.max(np.abs(ref.tau_nm)))
+                    diff = float(np.max(np.abs(fast.tau_nm - ref.tau_nm))) / scale
+                    worst = max(worst, diff)
+                    if not diff <= SELF_CHECK_RTOL:
+                        raise KernelMismatch(
+                            f"compiled impedance law differs from the reference by {diff:.3g} (relative) with "
+                            f"damping_design={design}, nullspace_projector={projector}, coriolis={coriolis}, "
+                            f"gravity={gravity}: refusing to control with it")
+        return worst

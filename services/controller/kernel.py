@@ -1,0 +1,419 @@
+"""The impedance law's arithmetic as one compiled kernel (numba, cached on disk).
+
+The same equations as ``services/controller/law.py`` (the readable reference, see its docstring), written
+as loops over the 6x7 Jacobian so that numba compiles them into one call without temporaries. Pinocchio
+still computes every kinematic and dynamic quantity (``J``, ``M^-1``, ``g``, ``C dq + g``); the kernel only
+combines them. Where the reference calls LAPACK it uses closed, exact-in-exact-arithmetic forms of the
+same quantities:
+
+- ``Lambda = (J M^-1 J^T + eps I)^-1`` and the static projector's ``(J J^T + eps I)^-1 J tau_0`` by a
+  Cholesky factorisation (both matrices are symmetric positive definite by construction);
+- ``Lambda^1/2`` by cyclic Jacobi rotations on the 6x6 ``Lambda`` (eigenvalues and vectors to working
+  precision, as ``numpy.linalg.eigh``).
+
+``COMPILED`` tells whether numba compiled it. Without numba the functions are still plain Python with the
+same results, far too slow for a control loop: ``services/controller/fast_law.py`` then falls back to the
+reference law and says so.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.geometry import _SMALL_ANGLE as SMALL_ANGLE  # the series switch of quat_exp, shared
+
+try:
+    import numba
+
+    COMPILED = True
+    _jit = numba.njit(cache=True, nogil=True)
+except ImportError:  # the pure-Python body is kept so that the maths is one text either way
+    numba = None
+    COMPILED = False
+
+    def _jit(fn):
+        return fn
+
+
+#: Layout of the kernel's output buffer: (start, stop) of each part.
+OUT_TAU = (0, 7)
+OUT_POSITION = (7, 10)
+OUT_QUAT = (10, 14)
+OUT_ERROR = (14, 20)
+OUT_DAMPING = (20, 26)
+OUT_WRENCH = (26, 32)
+OUT_SIZE = 32
+
+#: Layout of the scalar parameters.
+SCALAR_KN, SCALAR_ZN, SCALAR_DN_MIN, SCALAR_CLAMP_T, SCALAR_CLAMP_R, SCALAR_EPS = range(6)
+N_SCALARS = 6
+
+
+@_jit
+def quat_from_rotation(R, out):
+    """Shepperd's method, as ``common.geometry.quat_from_matrix``: (w, x, y, z) with w >= 0, written into ``out``."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    i = 0
+    if R[1, 1] > R[0, 0]:
+        i = 1
+    if R[2, 2] > R[i, i]:
+        i = 2
+    if tr >= R[i, i]:
+        s = 2.0 * math.sqrt(max(1.0 + tr, 0.0))
+        w, x, y, z = 0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s
+    elif i == 0:
+        s = 2.0 * math.sqrt(max(1.0 + R[0, 0] - R[1, 1] - R[2, 2], 0.0))
+        w, x, y, z = (R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s
+    elif i == 1:
+        s = 2.0 * math.sqrt(max(1.0 + R[1, 1] - R[0, 0] - R[2, 2], 0.0))
+        w, x, y, z = (R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + R[2, 2] - R[0, 0] - R[1, 1], 0.0))
+        w, x, y, z = (R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    out[0] = w / n
+    out[1] = x / n
+    out[2] = y / n
+    out[3] = z / n
+
+
+@_jit
+def cholesky_inverse(A, out):
+    """``out = A^-1`` for a symmetric positive definite ``A`` (lower Cholesky factor, then its inverse)."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / d
+    # Linv = L^-1 (lower triangular), by forward substitution on the identity.
+    Li = np.zeros((n, n))
+    for j in range(n):
+        Li[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, n):
+            s = 0.0
+            for k in range(j, i):
+                s -= L[i, k] * Li[k, j]
+            Li[i, j] = s / L[i, i]
+    # A^-1 = L^-T L^-1, symmetric by construction.
+    for i in range(n):
+        for j in range(i, n):
+            s = 0.0
+            for k in range(j, n):
+                s += Li[k, i] * Li[k, j]
+            out[i, j] = s
+            out[j, i] = s
+
+
+@_jit
+def symmetric_sqrt(A, out):
+    """``out = A^1/2`` of a symmetric positive semi-definite ``A``: cyclic Jacobi eigen-decomposition
+    ``A = V diag(w) V^T``, then ``V diag(sqrt(max(w, 0))) V^T``."""
+    n = A.shape[0]
+    a = A.copy()
+    V = np.eye(n)
+    for _sweep in range(100):
+        off = 0.0
+        scale = 0.0
+        for i in range(n):
+            scale += a[i, i] * a[i, i]
+            for j in range(i + 1, n):
+                off += a[i, j] * a[i, j]
+        if off <= 1e-36 * scale or off == 0.0:
+            break
+        for p in range(n - 1):
+            for r in range(p + 1, n):
+                apr = a[p, r]
+                if apr == 0.0:
+                    continue
+                theta = (a[r, r] - a[p, p]) / (2.0 * apr)
+                t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                # a <- G^T a G with the rotation in the (p, r) plane, which zeroes a[p, r].
+                for k in range(n):
+                    akp = a[k, p]
+                    akr = a[k, r]
+                    a[k, p] = c * akp - s * akr
+                    a[k, r] = s * akp + c * akr
+                for k in range(n):
+                    apk = a[p, k]
+                    ark = a[r, k]
+                    a[p, k] = c * apk - s * ark
+                    a[r, k] = s * apk + c * ark
+                for k in range(n):
+                    vkp = V[k, p]
+                    vkr = V[k, r]
+                    V[k, p] = c * vkp - s * vkr
+                    V[k, r] = s * vkp + c * vkr
+    for i in range(n):
+        for j in range(i, n):
+            s = 0.0
+            for k in range(n):
+                s += V[i, k] * math.sqrt(max(a[k, k], 0.0)) * V[j, k]
+            out[i, j] = s
+            out[j, i] = s
+
+
+@_jit
+def _clamp_norm3(v, limit):
+    n = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if n > limit:
+        f = limit / n
+        v[0] *= f
+        v[1] *= f
+        v[2] *= f
+
+
+@_jit
+def impedance_torque(J, Minv, nle, g, p, R, q, dq, p_ref, quat_ref, twist, wrench, qn, K, Z, scalars,
+                     inertia_damping, dynamic_projector, coriolis, has_twist, out):
+    """One evaluation of the impedance law; writes torque, pose, error, damping and wrench into ``out``.
+
+    ``J`` (6 x n) is the TCP Jacobian in LOCAL_WORLD_ALIGNED, ``Minv`` Pinocchio's ``M^-1`` (upper triangle
+    filled; read only when the inertia design or the dynamic projector needs it), ``nle`` = C dq + g and ``g``
+    (read only with ``coriolis``). ``scalars`` follows the ``SCALAR_*`` layout.
+    """
+    n = q.shape[0]
+    Kn = scalars[SCALAR_KN]
+    Zn = scalars[SCALAR_ZN]
+    eps = scalars[SCALAR_EPS]
+
+    # Pose and error e = (p - p_d, log(R R_d^T)), each part clamped in norm.
+    quat = np.empty(4)
+    quat_from_rotation(R, quat)
+    e = np.empty(6)
+    for i in range(3):
+        e[i] = p[i] - p_ref[i]
+    w1, x1, y1, z1 = quat[0], quat[1], quat[2], quat[3]
+    w2, x2, y2, z2 = quat_ref[0], quat_ref[1], quat_ref[2], quat_ref[3]
+    w = w1 * w2 + x1 * x2 + y1 * y2 + z1 * z2
+    x = -w1 * x2 + x1 * w2 - y1 * z2 + z1 * y2
+    y = -w1 * y2 + x1 * z2 + y1 * w2 - z1 * x2
+    z = -w1 * z2 - x1 * y2 + y1 * x2 + z1 * w2
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    s = math.sqrt(x * x + y * y + z * z)
+    if s < 1e-12:
+        e[3], e[4], e[5] = 2.0 * x, 2.0 * y, 2.0 * z
+    else:
+        f = 2.0 * math.atan2(s, w) / s
+        e[3], e[4], e[5] = x * f, y * f, z * f
+    rot = e[3:]
+    _clamp_norm3(e, scalars[SCALAR_CLAMP_T])
+    _clamp_norm3(rot, scalars[SCALAR_CLAMP_R])
+
+    # Cartesian velocity error J dq - xdot_d.
+    xdot = np.zeros(6)
+    for i in range(6):
+        acc = 0.0
+        for j in range(n):
+            acc += J[i, j] * dq[j]
+        xdot[i] = acc - twist[i] if has_twist else acc
+
+    need_dynamics = inertia_damping or dynamic_projector
+    Mi = np.empty((n, n))
+    JMinv = np.zeros((6, n))
+    Lam = np.empty((6, 6))
+    if need_dynamics:
+        for i in range(n):
+            for j in range(i, n):
+                Mi[i, j] = Minv[i, j]
+                Mi[j, i] = Minv[i, j]
+        for i in range(6):
+            for j in range(n):
+                acc = 0.0
+                for k in range(n):
+                    acc += J[i, k] * Mi[k, j]
+                JMinv[i, j] = acc
+        A = np.empty((6, 6))
+        for i in range(6):
+            for j in range(6):
+                acc = 0.0
+                for k in range(n):
+                    acc += JMinv[i, k] * J[j, k]
+                A[i, j] = acc
+        for i in range(6):
+            for j in range(i + 1, 6):  # symmetric in exact arithmetic: use one triangle
+                A[j, i] = A[i, j]
+            A[i, i] += eps
+        cholesky_inverse(A, Lam)
+
+    D = np.zeros((6, 6))
+    if inertia_damping:
+        L_half = np.empty((6, 6))
+        symmetric_sqrt(Lam, L_half)
+        kz = np.empty(6)
+        for i in range(6):
+            kz[i] = math.sqrt(K[i]) * Z[i]
+        for i in range(6):
+            for j in range(6):
+                D[i, j] = L_half[i, j] * kz[j] + kz[i] * L_half[i, j]
+    else:
+        for i in range(6):
+            D[i, i] = 2.0 * Z[i] * math.sqrt(K[i])
+
+    F = np.empty(6)
+    for i in range(6):
+        acc = 0.0
+        for j in range(6):
+            acc += D[i, j] * xdot[j]
+        F[i] = -K[i] * e[i] - acc + wrench[i]
+    tau = np.empty(n)
+    for j in range(n):
+        acc = 0.0
+        for i in range(6):
+            acc += J[i, j] * F[i]
+        tau[j] = acc
+
+    # Nullspace joint impedance, projected so that it does not disturb the TCP.
+    tau0 = np.empty(n)
+    sqrt_kn = math.sqrt(Kn)
+    for j in range(n):
+        if inertia_damping:
+            m_diag = 1.0 / max(Mi[j, j], 1e-9)
+            dn = 2.0 * Zn * math.sqrt(Kn * m_diag)
+        else:
+            dn = 2.0 * Zn * sqrt_kn
+        tau0[j] = -Kn * (q[j] - qn[j]) - max(dn, scalars[SCALAR_DN_MIN]) * dq[j]
+    y6 = np.empty(6)
+    if dynamic_projector:
+        b = np.empty(6)
+        for i in range(6):
+            acc = 0.0
+            for k in range(n):
+                acc += JMinv[i, k] * tau0[k]
+            b[i] = acc
+        for i in range(6):
+            acc = 0.0
+            for k in range(6):
+                acc += Lam[i, k] * b[k]
+            y6[i] = acc
+    else:
+        A2 = np.empty((6, 6))
+        for i in range(6):
+            for j in range(i, 6):
+                acc = 0.0
+                for k in range(n):
+                    acc += J[i, k] * J[j, k]
+                A2[i, j] = acc
+                A2[j, i] = acc
+            A2[i, i] += eps
+        A2inv = np.empty((6, 6))
+        cholesky_inverse(A2, A2inv)
+        b = np.empty(6)
+        for i in range(6):
+            acc = 0.0
+            for k in range(n):
+                acc += J[i, k] * tau0[k]
+            b[i] = acc
+        for i in range(6):
+            acc = 0.0
+            for k in range(6):
+                acc += A2inv[i, k] * b[k]
+            y6[i] = acc
+    for j in range(n):
+        acc = 0.0
+        for i in range(6):
+            acc += J[i, j] * y6[i]
+        tau[j] += tau0[j] - acc
+        if coriolis:
+            tau[j] += nle[j] - g[j]
+
+    for j in range(n):
+        out[OUT_TAU[0] + j] = tau[j]
+    for i in range(3):
+        out[OUT_POSITION[0] + i] = p[i]
+    for i in range(4):
+        out[OUT_QUAT[0] + i] = quat[i]
+    for i in range(6):
+        out[OUT_ERROR[0] + i] = e[i]
+        out[OUT_DAMPING[0] + i] = D[i, i]
+        out[OUT_WRENCH[0] + i] = F[i]
+
+
+@_jit
+def slerp_into(q0, q1, s, out):
+    """``common.geometry.slerp(q0, q1, s)`` written into ``out``: ``q0 * exp(s * log(conj(q0) * q1))`` on unit
+    quaternions, the logarithm on the shortest path, with the same small-angle series."""
+    n0 = math.sqrt(q0[0] * q0[0] + q0[1] * q0[1] + q0[2] * q0[2] + q0[3] * q0[3])
+    n1 = math.sqrt(q1[0] * q1[0] + q1[1] * q1[1] + q1[2] * q1[2] + q1[3] * q1[3])
+    aw, ax, ay, az = q0[0] / n0, q0[1] / n0, q0[2] / n0, q0[3] / n0
+    bw, bx, by, bz = q1[0] / n1, q1[1] / n1, q1[2] / n1, q1[3] / n1
+    # d = conj(a) * b
+    w = aw * bw + ax * bx + ay * by + az * bz
+    x = aw * bx - bw * ax - (ay * bz - az * by)
+    y = aw * by - bw * ay - (az * bx - ax * bz)
+    z = aw * bz - bw * az - (ax * by - ay * bx)
+    nd = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / nd, x / nd, y / nd, z / nd
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    nu = math.sqrt(x * x + y * y + z * z)
+    if nu < 1e-8:
+        factor = 2.0 / w * (1.0 - nu * nu / (3.0 * w * w))
+    else:
+        factor = 2.0 * math.atan2(nu, w) / nu
+    # exp(s * delta)
+    rx, ry, rz = s * factor * x, s * factor * y, s * factor * z
+    theta2 = rx * rx + ry * ry + rz * rz
+    theta = math.sqrt(theta2)
+    if theta < SMALL_ANGLE:
+        k = 0.5 - theta2 / 48.0 + theta2 * theta2 / 3840.0
+    else:
+        k = math.sin(0.5 * theta) / theta
+    ew, ex, ey, ez = math.cos(0.5 * theta), k * rx, k * ry, k * rz
+    # a * e, normalised
+    rw = aw * ew - (ax * ex + ay * ey + az * ez)
+    rxx = aw * ex + ew * ax + (ay * ez - az * ey)
+    ryy = aw * ey + ew * ay + (az * ex - ax * ez)
+    rzz = aw * ez + ew * az + (ax * ey - ay * ex)
+    nr = math.sqrt(rw * rw + rxx * rxx + ryy * ryy + rzz * rzz)
+    out[0] = rw / nr
+    out[1] = rxx / nr
+    out[2] = ryy / nr
+    out[3] = rzz / nr
+
+
+@_jit
+def torque_guard(tau, feedforward, has_feedforward, last, limit, step, out):
+    """``services.controller.safety.TorqueGuard.apply`` in one pass; returns the flags as bits
+    (1: non-finite, 2: rate limited, 4: torque limited). ``last`` is updated in place."""
+    n = tau.shape[0]
+    non_finite = False
+    for j in range(n):
+        if not math.isfinite(tau[j]):
+            non_finite = True
+    use_ff = has_feedforward
+    if use_ff:
+        for j in range(n):
+            if not math.isfinite(feedforward[j]):
+                non_finite = True
+                use_ff = False
+    rate_limited = False
+    torque_limited = False
+    for j in range(n):
+        target = 0.0 if non_finite else tau[j]
+        limited = min(max(target, last[j] - step), last[j] + step)
+        if limited != target:
+            rate_limited = True
+        total = limited + feedforward[j] if use_ff else limited
+        clamped = min(max(total, -limit[j]), limit[j])
+        if clamped != total:
+            torque_limited = True
+        out[j] = clamped
+        last[j] = clamped - feedforward[j] if use_ff else clamped
+    return (1 if non_finite else 0) | (2 if rate_limited else 0) | (4 if torque_limited else 0)
