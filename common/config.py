@@ -16,6 +16,7 @@ from common.bounds import CONTROLLER_BOUNDS, OutOfBounds, saturate
 from common.codec import InvalidMessage, check_finite
 from common.keys import InvalidKeyName, check_name
 from common.messages import ControllerConfig, DampingDesign, JointVec, NullspaceProjector, Vec3, Vec4
+from common.robot_limits import TORQUE_LIMIT_NM
 
 #: Working pose for table tasks [rad]: TCP at about (0.55, 0, 0.40) m in the base frame with the tool
 #: pointing straight down, elbow up, all joints well inside their limits (Jacobian condition ~9).
@@ -82,8 +83,6 @@ FriVersion = Literal["1.11", "1.14", "1.15", "1.16", "2.5", "2.7"]
 
 
 def _torque_limits() -> list[float]:
-    from common.robot_model import TORQUE_LIMIT_NM  # imported late: robot_model imports this module
-
     return [float(x) for x in TORQUE_LIMIT_NM]
 
 

@@ -14,6 +14,9 @@ import numpy as np
 
 from common.config import ToolConfig
 
+# The manufacturer's limits live in their own module (the config uses them too); importable from here as well.
+from common.robot_limits import POSITION_LIMIT_RAD, TORQUE_LIMIT_NM, VELOCITY_LIMIT_RAD_S  # noqa: F401
+
 MODEL_DIR = Path(__file__).resolve().parent / "models" / "iiwa14"
 ROBOT_XML = MODEL_DIR / "iiwa14.xml"
 SCENE_XML = MODEL_DIR / "scene.xml"
@@ -25,10 +28,6 @@ TCP_SITE = "tcp"
 FLANGE_SITE = "flange"
 TOOL_BODY = "tool"
 
-#: Manufacturer's limits of the iiwa 14 R820 (the parameter table), per joint A1..A7.
-POSITION_LIMIT_RAD = np.radians([170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 175.0])
-VELOCITY_LIMIT_RAD_S = np.radians([85.0, 85.0, 100.0, 75.0, 130.0, 135.0, 135.0])
-TORQUE_LIMIT_NM = np.array([320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0])
 LINK_MASSES_KG = {"base": 5.0, "link1": 5.76, "link2": 6.35, "link3": 3.5, "link4": 3.5,
                   "link5": 3.5, "link6": 1.8, "link7": 1.2}
 

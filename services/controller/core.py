@@ -38,8 +38,8 @@ from common.messages import (
     WrenchCommand,
 )
 from common.robot_model import TORQUE_LIMIT_NM
-from services.controller.filters import LowPass, PoseLowPass
 from services.controller.fast_law import FastImpedanceLaw
+from services.controller.filters import LowPass, PoseLowPass
 from services.controller.law import Gains
 from services.controller.safety import TorqueGuard
 
