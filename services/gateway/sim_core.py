@@ -15,7 +15,6 @@ import numpy as np
 from common.bounds import PERTURB_FORCE_MAX_N, PERTURB_TORQUE_MAX_NM, saturate_symmetric
 from common.codec import InvalidMessage, check_finite
 from common.config import GatewayConfig, ToolConfig
-from common.geometry import quat_from_matrix
 from common.messages import Perturbation, Pose, RobotState, SimTruth
 from common.robot_model import (
     FLANGE_SITE,
@@ -38,6 +37,10 @@ class PerturbationRejected(ValueError):
 class SimRobot:
     """MuJoCo plant with the robot's own gravity compensation, torque limits and perturbation input."""
 
+    #: The applied wrench while no perturbation acts (never written to: a new array replaces it).
+    _NO_WRENCH = np.zeros(6)
+    _NO_WRENCH.flags.writeable = False
+
     def __init__(self, config: GatewayConfig | None = None, tool: ToolConfig | None = None) -> None:
         self.config = config or GatewayConfig()
         period_s = 1.0 / self.config.control_rate_hz
@@ -53,6 +56,10 @@ class SimRobot:
         )
         self.data = mujoco.MjData(self.model)
         self._scratch = mujoco.MjData(self.model)  # gravity evaluation at zero velocity
+        self._scratch.qvel[:] = 0.0
+        self._gravity_nv = np.zeros(self.model.nv)
+        self._torque_lower_nm = -TORQUE_LIMIT_NM
+        self._quat = np.empty(4)
         self.qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
         self.vadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
         self.tcp_site = self.model.site(TCP_SITE).id
@@ -66,7 +73,7 @@ class SimRobot:
         self._perturbation: Perturbation | None = None
         self._perturbation_end_ns: int | None = None
         self._pending_perturbations: list[Perturbation] = []
-        self._applied_tcp_base = np.zeros(6)
+        self._applied_tcp_base = self._NO_WRENCH
         self._contact_tcp_base = np.zeros(6)
         self._contact_count = 0
         self.reset(np.asarray(self.config.initial_q_rad, dtype=float))
@@ -95,14 +102,12 @@ class SimRobot:
 
     def gravity_torque(self) -> np.ndarray:
         """g(q) [N m] of the model, as the robot's own gravity compensation computes it."""
-        s = self._scratch
+        s = self._scratch  # its velocities stay zero: rne without acceleration is then g(q) alone
         s.qpos[:] = self.data.qpos
-        s.qvel[:] = 0.0
         mujoco.mj_kinematics(self.model, s)
         mujoco.mj_comPos(self.model, s)
-        out = np.zeros(self.model.nv)
-        mujoco.mj_rne(self.model, s, 0, out)
-        return out[self.vadr]
+        mujoco.mj_rne(self.model, s, 0, self._gravity_nv)
+        return self._gravity_nv[self.vadr]
 
     # -- perturbations ----------------------------------------------------------------------------
 
@@ -149,9 +154,11 @@ class SimRobot:
 
     def _apply_perturbation(self) -> None:
         d = self.data
-        d.qfrc_applied[:] = 0.0
-        self._applied_tcp_base[:] = 0.0
         p = self._perturbation
+        if p is None and self._applied_tcp_base is self._NO_WRENCH:
+            return  # nothing applied now or last step: qfrc_applied is still zero
+        d.qfrc_applied[:] = 0.0
+        self._applied_tcp_base = self._NO_WRENCH
         if p is None:
             return
         if self._perturbation_end_ns is not None and self.stamp_ns >= self._perturbation_end_ns:
@@ -161,6 +168,7 @@ class SimRobot:
         w = np.asarray(p.wrench, dtype=float)
         force, torque = (w[:3], w[3:]) if p.frame == "base" else (R @ w[:3], R @ w[3:])
         mujoco.mj_applyFT(self.model, d, force, torque, point, body, d.qfrc_applied)
+        self._applied_tcp_base = np.zeros(6)
         if p.body in ("tcp", TOOL_BODY):
             r = point - d.site_xpos[self.tcp_site]
             self._applied_tcp_base[:3] = force
@@ -170,9 +178,13 @@ class SimRobot:
 
     def step(self, tau_overlay_nm: np.ndarray) -> None:
         """Advance one control period with the overlay torque [N m] held; the seq advances by one."""
-        tau = np.clip(np.nan_to_num(np.asarray(tau_overlay_nm, dtype=float)), -TORQUE_LIMIT_NM, TORQUE_LIMIT_NM)
+        # Clamped to the torque limits (an infinity to its limit), NaN to zero: nan_to_num and clip, without
+        # their per-call overhead.
+        tau = np.minimum(np.maximum(np.asarray(tau_overlay_nm, dtype=float), self._torque_lower_nm), TORQUE_LIMIT_NM)
+        np.copyto(tau, 0.0, where=np.isnan(tau))
         self.tau_commanded[:] = tau
-        self._start_pending_perturbations()
+        if self._pending_perturbations:
+            self._start_pending_perturbations()
         for _ in range(self.config.physics_substeps):
             total = tau + (self.gravity_torque() if self.gravity_compensation else 0.0)
             # ctrlrange is the torque limit: MuJoCo clamps the sum of gravity compensation and overlay.
@@ -186,9 +198,12 @@ class SimRobot:
 
     def _update_truth(self) -> None:
         d, m = self.data, self.model
-        tau_ext = d.qfrc_applied[self.vadr].copy()
+        tau_ext = d.qfrc_applied[self.vadr]  # indexing by an array copies
         contact = np.zeros(6)
         count = 0
+        if d.ncon == 0:
+            self._tau_external, self._contact_tcp_base, self._contact_count = tau_ext, contact, 0
+            return
         qfrc = np.zeros(m.nv)
         frame_force = np.zeros(6)
         p_tcp = d.site_xpos[self.tcp_site]
@@ -220,7 +235,12 @@ class SimRobot:
 
     def _pose(self, site: int) -> Pose:
         d = self.data
-        return Pose(d.site_xpos[site].tolist(), quat_from_matrix(d.site_xmat[site].reshape(3, 3)).tolist())
+        # MuJoCo's conversion (C, normalised), with the stack's sign convention w >= 0 as quat_from_matrix.
+        q = self._quat
+        mujoco.mju_mat2Quat(q, d.site_xmat[site])
+        if q[0] < 0.0:
+            q *= -1.0
+        return Pose(d.site_xpos[site].tolist(), q.tolist())
 
     def state(self, mode: str = "lockstep", holding: bool = False, counts: tuple[int, int, int] = (0, 0, 0)) -> RobotState:
         d = self.data
