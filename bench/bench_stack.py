@@ -109,18 +109,20 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
 
 
 class Table:
-    """Fixed columns: figure | value | reference | reference value | ratio."""
+    """Fixed columns: figure | value | reference | reference value | ratio | aim (where the figure has one)."""
 
-    WIDTHS = (42, 24, 34, 22, 8)
+    WIDTHS = (42, 24, 34, 22, 8, 14)
 
-    def __init__(self, title: str, value_header: str, ref_header: str, ratio_header: str = "ratio") -> None:
+    def __init__(self, title: str, value_header: str, ref_header: str, ratio_header: str = "ratio",
+                 aim_header: str = "") -> None:
         print(f"\n{title}", flush=True)
-        self.row("figure", value_header, "reference (same run)", ref_header, ratio_header)
+        self.row("figure", value_header, "reference (same run)", ref_header, ratio_header, aim_header)
         print("  " + "-" * (sum(self.WIDTHS) + 2 * (len(self.WIDTHS) - 1)), flush=True)
 
-    def row(self, figure: str, value: str, ref: str = "", ref_value: str = "", ratio: str = "") -> None:
+    def row(self, figure: str, value: str, ref: str = "", ref_value: str = "", ratio: str = "", aim: str = "") -> None:
         w = self.WIDTHS
-        print(f"  {figure:<{w[0]}}  {value:>{w[1]}}  {ref:<{w[2]}}  {ref_value:>{w[3]}}  {ratio:>{w[4]}}", flush=True)
+        print(f"  {figure:<{w[0]}}  {value:>{w[1]}}  {ref:<{w[2]}}  {ref_value:>{w[3]}}  {ratio:>{w[4]}}  {aim:<{w[5]}}",
+              flush=True)
 
 
 def note(text: str) -> None:
@@ -208,6 +210,7 @@ def bench_tick(ticks: int, warm: int) -> dict:
     from common.codec import decode, encode
     from common.messages import JointTorqueCommand, RobotState
     from services.controller.core import ImpedanceController
+    from services.controller.fast_law import FastImpedanceLaw
     from services.controller.law import ImpedanceLaw
     from services.gateway.sim_core import SimRobot
 
@@ -249,14 +252,15 @@ def bench_tick(ticks: int, warm: int) -> dict:
             node_ns.append(t4 - t0)
             commands.append(command)
 
-    # The law alone, on the recorded inputs, with its own Pinocchio data.
-    law = ImpedanceLaw(traj["pin_model"])
-    law_ns = []
-    with quiet_gc():
-        for args, kwargs, _ in traj["law_calls"]:
-            t0 = clock()
-            law.compute(*args, **kwargs)
-            law_ns.append(clock() - t0)
+    # The law alone, on the recorded inputs, with its own Pinocchio data: the controller's (compiled) law and
+    # the readable reference formulation it is tested against.
+    law_ns, law_ref_ns = [], []
+    for law, samples in ((FastImpedanceLaw(traj["pin_model"]), law_ns), (ImpedanceLaw(traj["pin_model"]), law_ref_ns)):
+        with quiet_gc():
+            for args, kwargs, _ in traj["law_calls"]:
+                t0 = clock()
+                law.compute(*args, **kwargs)
+                samples.append(clock() - t0)
 
     # Core overhead: the same steps with the law replaced by its recorded output (filters, guard, messages).
     ctrl = controller()
@@ -309,6 +313,8 @@ def bench_tick(ticks: int, warm: int) -> dict:
         "mj_step": stats_us(mj_ns[cut]),
         "sim_robot_step": stats_us(traj["sim_step_ns"][cut]),
         "law_compute": stats_us(law_ns[law_cut]),
+        "law_reference": stats_us(law_ref_ns[law_cut]),
+        "law_compiled": FastImpedanceLaw(traj["pin_model"], self_check=False).compiled,
         "core_overhead": stats_us(overhead_ns[cut]),
         "robot_state_encode": stats_us(enc_state_ns[cut]),
         "robot_state_decode": stats_us(dec_ns[cut]),
@@ -323,10 +329,80 @@ def bench_tick(ticks: int, warm: int) -> dict:
     }
 
 
+def bench_services(steps: int) -> dict:
+    """Trajectory generator and FT estimator steps in a closed loop (sim, controller, trajectory, estimator):
+    a 10 cm goal, then a spiral overlay; the trajectory step is timed while it moves the reference."""
+    import mujoco
+
+    from common.config import FtParams, TrajectoryParams
+    from common.messages import Pose, TrajectoryGoal, TrajectoryOverlay
+    from common.robot_model import load_pinocchio
+    from services.controller.core import ImpedanceController
+    from services.ft_estimator.core import FtEstimator
+    from services.gateway.sim_core import SimRobot
+    from services.trajectory.core import TrajectoryGenerator
+
+    pin_model = load_pinocchio()
+    sim = SimRobot()
+    ctrl = ImpedanceController(pin_model)
+    traj = TrajectoryGenerator(pin_model, TrajectoryParams())
+    ft = FtEstimator(pin_model, FtParams())
+    clock = time.perf_counter_ns
+    traj_ns, ft_ns, mj_ns = [], [], []
+    reference_data = mujoco.MjData(sim.model)
+    start = sim.state().pose_tool_base
+    with quiet_gc():
+        for k in range(steps):
+            state = sim.state()
+            if k == 10:
+                traj.set_reference(ctrl.current("reference"))
+                goal = TrajectoryGoal(pose=Pose([start.position_m[0], start.position_m[1] + 0.1, start.position_m[2]],
+                                                list(start.quat_wxyz)), seq=state.seq)
+                traj.submit(goal)
+            elif k == steps // 2:
+                traj.submit(TrajectoryOverlay(kind="spiral", radius_m=0.02, speed_m_s=0.05, ring_spacing_m=0.005,
+                                              seq=state.seq))
+            t0 = clock()
+            out = traj.step(state)
+            t1 = clock()
+            ft.step(state)
+            t2 = clock()
+            if out.reference is not None:
+                ctrl.submit(out.reference)
+                if k > 20:
+                    traj_ns.append(t1 - t0)
+            if k > 20:
+                ft_ns.append(t2 - t1)
+            sim.step(np.asarray(ctrl.step(state).command.tau_nm))
+            reference_data.qpos[:] = sim.data.qpos  # the in-run reference: one mj_step of the plant's model here
+            reference_data.qvel[:] = sim.data.qvel
+            t3 = clock()
+            mujoco.mj_step(sim.model, reference_data)
+            mj_ns.append(clock() - t3)
+    return {"steps": steps, "trajectory_step_moving": stats_us(traj_ns), "ft_step": stats_us(ft_ns),
+            "mj_step": stats_us(mj_ns)}
+
+
+def print_services(r: dict) -> None:
+    t = Table(f"1b. Service steps  ({r['steps']} closed-loop steps: a 10 cm goal, then a spiral overlay; median / p99)",
+              "median / p99", "median / p99", "ratio med", "aim")
+    mj = r["mj_step"]
+    for name, key in (("TrajectoryGenerator.step while moving", "trajectory_step_moving"),
+                      ("FtEstimator.step", "ft_step")):
+        s = r[key]
+        t.row(name, fmt_us(s), "mujoco.mj_step (same model)", fmt_us(mj), f"{s['median_us'] / mj['median_us']:.2f}x",
+              f"med <= 20 us {'ok' if s['median_us'] <= 20.0 else 'MISSED'}")
+
+
+def _aim(ok: bool, text: str) -> str:
+    return f"{text} {'ok' if ok else 'MISSED'}"
+
+
 def print_tick(r: dict) -> None:
     t = Table(f"1. Controller tick  ({r['ticks']} ticks after {r['warmup']} warm-up, closed-loop trajectory with "
-              f"+-4 cm reference steps; median / p99)", "median / p99", "median / p99", "ratio med")
+              f"+-4 cm reference steps; median / p99)", "median / p99", "median / p99", "ratio med", "aim")
     mj, step = r["mj_step"], r["controller_step"]
+    mj_med = mj["median_us"]
 
     def ratio(a: dict, b: dict) -> str:
         return f"{a['median_us'] / b['median_us']:.2f}x"
@@ -334,17 +410,21 @@ def print_tick(r: dict) -> None:
     def share(a: dict, b: dict) -> str:
         return f"{100 * a['median_us'] / b['median_us']:.0f}%"
 
-    t.row("ImpedanceController.step", fmt_us(step), "mujoco.mj_step (same model)", fmt_us(mj), ratio(step, mj))
+    t.row("ImpedanceController.step", fmt_us(step), "mujoco.mj_step (same model)", fmt_us(mj), ratio(step, mj),
+          _aim(step["median_us"] <= 3 * mj_med and step["p99_us"] <= 10 * mj_med, "med <= 3x, p99 <= 10x"))
     t.row("SimRobot.step (gateway plant step)", fmt_us(r["sim_robot_step"]), "mujoco.mj_step (same model)",
-          fmt_us(mj), ratio(r["sim_robot_step"], mj))
-    t.row("  law alone: ImpedanceLaw.compute", fmt_us(r["law_compute"]), "ImpedanceController.step", fmt_us(step),
+          fmt_us(mj), ratio(r["sim_robot_step"], mj), _aim(r["sim_robot_step"]["median_us"] <= 2 * mj_med, "med <= 2x"))
+    law_name = "FastImpedanceLaw" if r["law_compiled"] else "FastImpedanceLaw (NO numba: reference)"
+    t.row(f"  law alone: {law_name}.compute", fmt_us(r["law_compute"]), "ImpedanceController.step", fmt_us(step),
           share(r["law_compute"], step))
+    t.row("  reference law (NumPy, the tests' oracle)", fmt_us(r["law_reference"]), f"{law_name}",
+          fmt_us(r["law_compute"]), ratio(r["law_reference"], r["law_compute"]))
     t.row("  core overhead (step, law stubbed)", fmt_us(r["core_overhead"]), "ImpedanceController.step",
           fmt_us(step), share(r["core_overhead"], step))
     t.row(f"RobotState encode ({r['robot_state_bytes']} B JSON)", fmt_us(r["robot_state_encode"]),
           "mujoco.mj_step (same model)", fmt_us(mj), ratio(r["robot_state_encode"], mj))
     t.row("RobotState decode (typed + finite check)", fmt_us(r["robot_state_decode"]), "mujoco.mj_step (same model)",
-          fmt_us(mj), ratio(r["robot_state_decode"], mj))
+          fmt_us(mj), ratio(r["robot_state_decode"], mj), _aim(r["robot_state_decode"]["median_us"] <= mj_med, "med <= 1x"))
     t.row(f"JointTorqueCommand encode ({r['command_bytes']} B)", fmt_us(r["command_encode"]),
           "mujoco.mj_step (same model)", fmt_us(mj), ratio(r["command_encode"], mj))
     t.row("JointTorqueCommand decode", fmt_us(r["command_decode"]), "mujoco.mj_step (same model)", fmt_us(mj),
@@ -352,7 +432,8 @@ def print_tick(r: dict) -> None:
     t.row("ControllerStatus encode", fmt_us(r["status_encode"]), "mujoco.mj_step (same model)", fmt_us(mj),
           ratio(r["status_encode"], mj))
     t.row("controller node work per state", fmt_us(r["controller_node_work"]), "1 kHz period", "1000.0 us",
-          share(r["controller_node_work"], {"median_us": 1000.0}))
+          share(r["controller_node_work"], {"median_us": 1000.0}),
+          _aim(r["controller_node_work"]["median_us"] <= 50.0, "med <= 50 us"))
     other_load_note(r)
     note("node work = decode state + step + encode command + encode status, timed as one span; "
          f"timer overhead {r['timer_overhead_ns']:.0f} ns per span (not subtracted)")
@@ -833,6 +914,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python bench/bench_stack.py", description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="short windows (a smoke run in under a minute)")
     parser.add_argument("--json", metavar="OUT", help="also write every figure as JSON to OUT")
+    parser.add_argument("--core-only", action="store_true",
+                        help="only the in-process figures (controller tick, plant step, decode, service steps)")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     parser.add_argument("--fds", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -843,6 +926,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     q = args.quick
     ticks, warm = (1000, 200) if q else (5000, 500)
+    service_steps = 1500 if q else 4000
     window = 1.5 if q else 5.0
     composed_steps = 1500 if q else 5000
     pipe_n = 2000 if q else 10000
@@ -881,6 +965,15 @@ def main(argv: list[str] | None = None) -> int:
         else:
             state_payload, command_payload = b"{}" * 700, b"{}" * 100
         results["tick"] = tick
+        load = OtherLoad()
+        services = attempt("services", lambda: bench_services(service_steps))
+        if services:
+            services["other_load_cores"] = load.cores()
+            print_services(services)
+            other_load_note(services)
+        results["services"] = services
+        if args.core_only:
+            return _finish(args, results, meta, started)
 
         ls = results["lockstep"]
         load = OtherLoad()
@@ -907,6 +1000,10 @@ def main(argv: list[str] | None = None) -> int:
         rt["other_load_cores"] = load.cores()
         print_realtime(rt)
 
+    return _finish(args, results, meta, started)
+
+
+def _finish(args: argparse.Namespace, results: dict, meta: dict, started: float) -> int:
     meta["loadavg_end"] = list(os.getloadavg())
     meta["duration_s"] = time.time() - started
     print(f"\ndone in {meta['duration_s']:.0f} s; load avg at the end "

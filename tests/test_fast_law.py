@@ -1,0 +1,181 @@
+"""The compiled control path equals the readable reference formulation.
+
+The controller runs ``FastImpedanceLaw`` (Pinocchio + one numba kernel), the compiled slerp in its reference
+filter and the compiled torque guard; the reference formulation (``ImpedanceLaw.compute``, ``geometry.slerp``,
+``TorqueGuard.apply_reference``) stays the oracle. Two backward-stable evaluations of the same maths agree to
+rounding times the condition of what they invert, so away from singularities the bound is 1e-12 relative to
+the torque, and near one it is 1e-12 relative times the condition number of ``J M^-1 J^T + eps I``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from common.config import WORKING_POSE_RAD
+from common.geometry import slerp
+from common.robot_limits import TORQUE_LIMIT_NM
+from common.robot_model import load_pinocchio
+from services.controller import kernel
+from services.controller.fast_law import FastImpedanceLaw, KernelMismatch
+from services.controller.law import Gains, ImpedanceLaw
+from services.controller.safety import TorqueGuard
+
+pytestmark = pytest.mark.skipif(not kernel.COMPILED, reason="numba is not installed: the controller runs the reference")
+
+MODEL = load_pinocchio()
+FAST = FastImpedanceLaw(MODEL)
+REFERENCE = ImpedanceLaw(MODEL)
+FIELDS = ("tau_nm", "position_tcp_base_m", "quat_tcp_base_wxyz", "pose_error", "damping_diag", "wrench_task_base")
+OPTIONS = [(design, projector, coriolis, gravity) for design in ("inertia", "unit_mass")
+           for projector in ("dynamic", "static") for coriolis in (True, False) for gravity in (True, False)]
+
+
+def _gains(rng, design, projector, coriolis, gravity) -> Gains:
+    return Gains(
+        stiffness=np.r_[rng.uniform(0.0, 3000.0, 3), rng.uniform(0.0, 300.0, 3)],
+        damping_factor=rng.uniform(0.0, 2.0, 6),
+        stiffness_nullspace=float(rng.uniform(0.0, 100.0)),
+        damping_factor_nullspace=float(rng.uniform(0.0, 2.0)),
+        damping_nullspace_min=float(rng.uniform(0.0, 5.0)),
+        damping_design=design,
+        nullspace_projector=projector,
+        coriolis=coriolis,
+        gravity=gravity,
+        error_clamp_translational_m=0.1,
+        error_clamp_rotational_rad=0.5,
+    )
+
+
+def _args(rng, q, gains, twist: bool):
+    position, quat = REFERENCE.tcp_pose(q + rng.uniform(-0.2, 0.2, 7))  # errors both inside and beyond the clamps
+    return (q, rng.uniform(-1.0, 1.0, 7), position, quat, rng.uniform(-0.2, 0.2, 6) if twist else None,
+            rng.uniform(-10.0, 10.0, 6), q + rng.uniform(-0.3, 0.3, 7), gains)
+
+
+def _condition(q: np.ndarray) -> float:
+    data = MODEL.createData()
+    J = pin.computeFrameJacobian(MODEL, data, q, FAST.frame_id, pin.LOCAL_WORLD_ALIGNED)
+    Minv = np.linalg.inv(pin.crba(MODEL, data, q))
+    eps = ImpedanceLaw.SINGULAR_EPS * np.eye(6)
+    return max(np.linalg.cond(J @ Minv @ J.T + eps), np.linalg.cond(J @ J.T + eps))
+
+
+def _assert_equal(fast, ref, rtol: float) -> None:
+    for name in FIELDS:
+        a, b = getattr(fast, name), getattr(ref, name)
+        scale = 1.0 + float(np.max(np.abs(b)))
+        assert np.max(np.abs(a - b)) <= rtol * scale, (name, a, b)
+    if ref.tau_gravity_nm is None:
+        assert fast.tau_gravity_nm is None
+    else:
+        np.testing.assert_array_equal(fast.tau_gravity_nm, ref.tau_gravity_nm)  # the same Pinocchio call
+
+
+@pytest.mark.parametrize("design,projector,coriolis,gravity", OPTIONS)
+def test_fast_law_equals_the_reference_on_random_states(design, projector, coriolis, gravity):
+    rng = np.random.default_rng(OPTIONS.index((design, projector, coriolis, gravity)))
+    checked = 0
+    while checked < 25:
+        q = np.asarray(WORKING_POSE_RAD) + rng.uniform(-0.8, 0.8, 7)
+        if _condition(q) > 1e3:
+            continue  # the singular neighbourhood has its own test and bound
+        args = _args(rng, q, _gains(rng, design, projector, coriolis, gravity), twist=checked % 2 == 0)
+        _assert_equal(FAST.compute(*args), REFERENCE.compute(*args), 1e-12)
+        checked += 1
+
+
+@pytest.mark.parametrize("design,projector", [(d, p) for d in ("inertia", "unit_mass") for p in ("dynamic", "static")])
+@pytest.mark.parametrize("offset", [0.0, 1e-8, 1e-5, 1e-3])
+def test_fast_law_equals_the_reference_near_a_singularity(design, projector, offset):
+    """The stretched-out arm (q2 = q4 = q6 = 0) is singular: Lambda is bounded only by the regularisation."""
+    rng = np.random.default_rng(7)
+    q = np.zeros(7)
+    q[[1, 3, 5]] = offset
+    q[[0, 2, 4, 6]] = rng.uniform(-1.0, 1.0, 4)
+    condition = _condition(q)
+    assert condition > 1e5  # it is near a singularity: the test exercises what it says
+    for _ in range(5):
+        args = _args(rng, q, _gains(rng, design, projector, True, True), twist=True)
+        fast, ref = FAST.compute(*args), REFERENCE.compute(*args)
+        assert np.all(np.isfinite(fast.tau_nm))
+        _assert_equal(fast, ref, 1e-12 * condition)
+
+
+def test_fast_law_output_is_not_overwritten_by_the_next_call():
+    rng = np.random.default_rng(3)
+    q = np.asarray(WORKING_POSE_RAD)
+    args = _args(rng, q, _gains(rng, "inertia", "dynamic", True, False), twist=False)
+    first = FAST.compute(*args)
+    kept = first.tau_nm.copy()
+    FAST.compute(*_args(rng, q + 0.1, _gains(rng, "unit_mass", "static", False, False), twist=True))
+    np.testing.assert_array_equal(first.tau_nm, kept)
+
+
+def test_a_kernel_that_differs_from_the_reference_is_refused(monkeypatch):
+    original = kernel.impedance_torque
+
+    def off_by_a_little(*args):
+        original(*args)
+        args[-1][0] += 1e-6  # the first joint's torque
+
+    monkeypatch.setattr(kernel, "impedance_torque", off_by_a_little)
+    with pytest.raises(KernelMismatch, match="differs from the reference"):
+        FastImpedanceLaw(MODEL)
+
+
+def test_symmetric_sqrt_squares_back_and_matches_eigh():
+    rng = np.random.default_rng(11)
+    for scale in (1e-3, 1.0, 1e6):
+        B = rng.normal(size=(6, 6))
+        A = scale * (B @ B.T + 1e-3 * np.eye(6))
+        out = np.empty((6, 6))
+        kernel.symmetric_sqrt(A, out)
+        w, V = np.linalg.eigh(A)
+        ref = (V * np.sqrt(w)) @ V.T
+        assert np.max(np.abs(out - ref)) <= 1e-12 * np.max(np.abs(ref)) * np.linalg.cond(A) ** 0.5
+        assert np.max(np.abs(out @ out - A)) <= 1e-12 * np.max(np.abs(A))
+        np.testing.assert_array_equal(out, out.T)
+
+
+def test_cholesky_inverse_matches_numpy():
+    rng = np.random.default_rng(12)
+    B = rng.normal(size=(6, 6))
+    A = B @ B.T + 0.1 * np.eye(6)
+    out = np.empty((6, 6))
+    kernel.cholesky_inverse(A, out)
+    assert np.max(np.abs(out - np.linalg.inv(A))) <= 1e-13 * np.linalg.cond(A) * np.max(np.abs(out))
+
+
+def test_compiled_slerp_equals_geometry_slerp():
+    rng = np.random.default_rng(13)
+    out = np.empty(4)
+    for i in range(500):
+        q0 = rng.normal(size=4)
+        # Far apart, close (the small-angle series of log and exp) and opposite hemispheres (shortest path).
+        q1 = (rng.normal(size=4), q0 + rng.normal(size=4) * 10.0 ** rng.uniform(-12, -1), -q0 + 1e-3)[i % 3]
+        s = float(rng.uniform(0.0, 1.0))
+        kernel.slerp_into(q0, q1, s, out)
+        assert np.max(np.abs(out - slerp(q0, q1, s))) <= 1e-15
+
+
+def test_compiled_torque_guard_equals_the_reference():
+    rng = np.random.default_rng(14)
+    fast, ref = TorqueGuard(TORQUE_LIMIT_NM), TorqueGuard(TORQUE_LIMIT_NM)
+    seen = set()
+    for i in range(400):
+        tau = rng.normal(0.0, 100.0, 7) * (3.0 if i % 7 == 0 else 1.0)
+        if i % 50 == 10:
+            tau[i % 7] = (np.nan, np.inf, -np.inf)[i % 3]
+        ff = None if i % 3 == 0 else rng.normal(0.0, 30.0, 7)
+        if ff is not None and i % 61 == 5:
+            ff[2] = np.nan
+        rate, dt = float(rng.uniform(100.0, 5000.0)), float(rng.uniform(0.0, 0.003))
+        a = fast.apply(tau, rate, dt, ff)
+        b = ref.apply_reference(tau, rate * max(dt, 0.0), ff)
+        np.testing.assert_array_equal(a.tau_nm, b.tau_nm)
+        np.testing.assert_array_equal(fast.last_nm, ref.last_nm)
+        assert (a.rate_limited, a.torque_limited, a.non_finite) == (b.rate_limited, b.torque_limited, b.non_finite)
+        seen.add((a.rate_limited, a.torque_limited, a.non_finite))
+    assert {(True, True, False), (True, False, False), (True, False, True)} <= seen  # every branch was taken
