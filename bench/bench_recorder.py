@@ -391,7 +391,7 @@ def diff_sessions(workdir: Path, steps: int) -> dict:
     from services.playback.diff import DiffOptions, diff_files
     from services.playback.plot import write_plot
     from services.playback.rerun import rerun
-    from services.recorder.composed import record_composed_session
+    from services.composed import record_composed_session
     from services.scenario.core import load_script
 
     config = msgspec.convert({"gateway": {"lockstep_participants": ["scenario"]}}, StackConfig)

@@ -1,21 +1,160 @@
-"""Several cores composed in one process on the in-process bus: the same nodes, no transport.
+"""Several cores composed in one process: the same nodes, one bus. The one place that composes them.
 
-Used for speed (a deployment that cannot hold a 1 ms deadline across processes composes the
-controller into the gateway's process) and for tests, which run whole sessions deterministically.
+- ``Composition``: the nodes of one robot on a given bus, the gateway (sim or FRI) built last, so that its
+  clock starts with everyone listening. With the FRI backend the controller runs inside the gateway's reply
+  path (``ReplyPathBus``): each reply carries the torque computed from the state it answers.
+- ``robot_process``: the composed layout's robot process (``python -m services.gateway --layout composed``):
+  a ``Composition`` on a ``BridgedBus``, so that every key is still published and served on zenoh and the
+  recorder, ``impctl`` and the zenoh command line see the same keys and messages as with one process per
+  service.
+- ``ComposedStack`` and ``record_composed_session``: whole sessions in one process on the in-process bus,
+  deterministic and synchronous, for tests and benchmarks.
 """
 
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
+from pathlib import Path
 
 from common.bus import Bus, LocalBus
-from common.codec import InvalidMessage, decode
+from common.codec import InvalidMessage, decode, encode
 from common.config import StackConfig
 from common.keys import Keys
 from common.messages import ControllerStatus, Event, JointTorqueCommand, RobotState, SimTruth, TrajectoryStatus
+from common.robot_model import load_pinocchio
 from services.controller.node import ControllerNode
-from services.gateway.node import GatewayNode
 from services.scenario.node import ScenarioNode
+
+ROBOT_SERVICES = ("controller", "trajectory", "ft_estimator")
+"""What the robot process runs beside the gateway in the composed layout."""
+
+
+class ReplyPathBus(Bus):
+    """The bus as the controller node sees it inside the FRI gateway's reply path: its subscription to the
+    robot state is kept here instead of subscribed (the gateway calls it with each state before replying), and
+    each command it publishes is also kept, for that reply. Everything else goes to the bus unchanged."""
+
+    def __init__(self, bus: Bus, keys: Keys) -> None:
+        self.bus, self.keys = bus, keys
+        self._on_state: Callable[[str, bytes], None] | None = None
+        self._command: bytes | None = None
+
+    def answer(self, state: RobotState) -> JointTorqueCommand | None:
+        """The controller's command for ``state`` (None when it gave none, e.g. for a repeated state)."""
+        self._command = None
+        self._on_state(self.keys.state, encode(state))
+        return None if self._command is None else decode(self._command, JointTorqueCommand)
+
+    def publisher(self, key: str, *, control: bool = False):
+        put = self.bus.publisher(key, control=control)
+        if key != self.keys.command:
+            return put
+
+        def put_command(payload: bytes) -> None:
+            self._command = payload
+            put(payload)
+
+        return put_command
+
+    def subscribe(self, key_expr: str, callback) -> None:
+        if key_expr == self.keys.state:
+            self._on_state = callback
+        else:
+            self.bus.subscribe(key_expr, callback)
+
+    def queryable(self, key: str, handler) -> None:
+        self.bus.queryable(key, handler)
+
+    def get(self, key_expr: str, payload: bytes | None = None, timeout_s: float = 2.0):
+        return self.bus.get(key_expr, payload, timeout_s)
+
+    def declare_token(self, key: str) -> None:
+        self.bus.declare_token(key)
+
+    def alive(self, key_expr: str, timeout_s: float = 1.0) -> list[str]:
+        return self.bus.alive(key_expr, timeout_s)
+
+    def close(self) -> None:
+        pass  # the bus belongs to the composition
+
+
+class Composition:
+    """The nodes of one robot on ``bus``: those of ``services`` (``controller``, ``trajectory``,
+    ``ft_estimator``), an optional lockstep script, then the gateway of ``[gateway] backend``."""
+
+    def __init__(self, bus: Bus, config: StackConfig, services: tuple[str, ...] = ROBOT_SERVICES, *,
+                 script: dict[int, list[tuple[str, bytes]]] | None = None, pin_model=None) -> None:
+        unknown = set(services) - set(ROBOT_SERVICES)
+        if unknown:
+            raise ValueError(f"cannot compose {', '.join(sorted(unknown))}: one of {', '.join(ROBOT_SERVICES)}")
+        self.bus, self.config = bus, config
+        self.keys = Keys(config.ns, config.robot)
+        fri = config.gateway.backend == "fri"
+        model = pin_model or load_pinocchio(config.tool)
+        self.reply_path = ReplyPathBus(bus, self.keys) if fri and "controller" in services else None
+        self.controller = ControllerNode(self.reply_path or bus, config, pin_model=model) \
+            if "controller" in services else None
+        self.trajectory = None
+        if "trajectory" in services:
+            from services.trajectory.node import TrajectoryNode
+
+            self.trajectory = TrajectoryNode(bus, config, pin_model=model)
+        self.ft_estimator = None
+        if "ft_estimator" in services:
+            from services.ft_estimator.node import FtEstimatorNode
+
+            self.ft_estimator = FtEstimatorNode(bus, config, pin_model=model)
+        self.scenario = ScenarioNode(bus, self.keys, script, ack=config.gateway.mode == "lockstep") \
+            if script is not None else None
+        if fri:
+            from services.gateway.fri_node import FriGatewayNode
+
+            self.gateway = FriGatewayNode(bus, config, answer=self.reply_path.answer if self.reply_path else None)
+        else:
+            from services.gateway.node import GatewayNode
+
+            self.gateway = GatewayNode(bus, config)
+
+    @property
+    def names(self) -> list[str]:
+        return [name for name in ("controller", "trajectory", "ft_estimator") if getattr(self, name) is not None]
+
+    def start(self) -> None:
+        self.gateway.start()
+
+    def stop(self) -> None:
+        self.gateway.stop()
+
+
+def robot_process(remote: Bus, config: StackConfig) -> Composition:
+    """The composed layout's robot process on ``remote`` (its zenoh session): the gateway, controller,
+    trajectory generator and FT estimator on a ``BridgedBus``. Refuses to start beside a controller that
+    already runs (two controllers must never command one robot)."""
+    from common.bus.bridged import BridgedBus
+
+    keys = Keys(config.ns, config.robot)
+    others = [k for k in remote.alive(keys.alive_all, timeout_s=0.5)
+              if k.rsplit("/", 1)[-1] in ("gateway", *ROBOT_SERVICES)]
+    if others:
+        raise ValueError(f"{', '.join(others)} already run(s) as {keys.prefix}: the composed robot process runs "
+                         "them itself (stop them, or use the split layout)")
+    # Lockstep waits for every participant anyway: publish on zenoh inline, which also paces the loop to what
+    # the transport takes. On a clock (realtime, FRI) the control loop must never wait for the transport.
+    deferred = config.gateway.mode == "realtime" or config.gateway.backend == "fri"
+    bus = BridgedBus(remote, deferred=deferred)
+    composition = Composition(bus, config)
+    stop = composition.stop
+
+    def stop_all() -> None:
+        stop()
+        bus.close()
+
+    composition.stop = stop_all  # the bridge's threads end with the process's nodes
+    return composition
+
+
+# -- whole sessions in one process, for tests and benchmarks ------------------------------------------
 
 
 class Recorder:
@@ -46,6 +185,12 @@ class Recorder:
         return on
 
 
+def run_lockstep(gateway, steps: int) -> None:
+    """Run (or continue) a lockstep session on the calling thread until the gateway has made ``steps`` steps."""
+    gateway.stop_at_seq = steps
+    gateway.start(background=False)
+
+
 class ComposedStack:
     """Gateway + controller (+ the trajectory generator when it is a lockstep participant, + an optional script)
     on one ``LocalBus``."""
@@ -56,22 +201,43 @@ class ComposedStack:
         self.keys = Keys(self.config.ns, self.config.robot)
         self.bus = LocalBus()
         self.recorder = Recorder(self.bus, self.keys, record, raw=raw)
-        self.controller = ControllerNode(self.bus, self.config, pin_model=pin_model)
-        self.trajectory = None
-        if "trajectory" in self.config.gateway.lockstep_participants:
-            from services.trajectory.node import TrajectoryNode
-
-            self.trajectory = TrajectoryNode(self.bus, self.config, pin_model=self.controller.core.law.model)
-        self.scenario = ScenarioNode(self.bus, self.keys, script, ack=self.config.gateway.mode == "lockstep") \
-            if script is not None else None
-        self.gateway = GatewayNode(self.bus, self.config)
+        services = ("controller", "trajectory") if "trajectory" in self.config.gateway.lockstep_participants \
+            else ("controller",)
+        self.composition = Composition(self.bus, self.config, services, script=script, pin_model=pin_model)
+        self.controller, self.trajectory = self.composition.controller, self.composition.trajectory
+        self.scenario, self.gateway = self.composition.scenario, self.composition.gateway
 
     def run_lockstep(self, steps: int) -> None:
         """Run (or continue) the session until the gateway has made ``steps`` steps in all."""
-        self.gateway.stop_at_seq = steps
-        with self.gateway._lock:
-            self.gateway._publish_locked()
+        run_lockstep(self.gateway, steps)
 
     def close(self) -> None:
         self.gateway.stop()
         self.bus.close()
+
+
+def record_composed_session(config: StackConfig, steps: int, directory: str | Path, *,
+                            script: dict[int, list[tuple[str, bytes]]] | None = None, session_id: str | None = None,
+                            services: tuple[str, ...] = (), pin_model=None) -> list[Path]:
+    """A whole session recorded in one process (gateway, controller, the optional ``services``, a script, and
+    the recorder on ``TappedLocalBus``), lockstep, synchronous; returns the files written, the same as the
+    recorder process writes.
+
+    ``services`` may name ``trajectory`` and ``ft_estimator``; list them (and ``scenario`` with a script)
+    in ``[gateway] lockstep_participants`` for their outputs to be part of every step."""
+    from services.recorder.node import RecorderNode
+    from services.recorder.taps import TappedLocalBus
+
+    bus = TappedLocalBus()
+    recorder = RecorderNode(bus, config, directory=str(directory), session_id=session_id, threaded=False)
+    composition = Composition(bus, config, ("controller", *services), script=script, pin_model=pin_model)
+    recorder.start()
+    try:
+        run_lockstep(composition.gateway, steps)
+        if composition.scenario is not None and composition.scenario.failures:
+            raise RuntimeError(f"the script failed: {composition.scenario.failures}")
+    finally:
+        composition.gateway.stop()
+        paths = recorder.stop("stop")
+        bus.close()
+    return [Path(p) for p in paths]

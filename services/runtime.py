@@ -90,7 +90,9 @@ def run_service(service: str, build: Callable[[Any, StackConfig, argparse.Namesp
         if hasattr(node, "start"):
             node.start()
         clock = config.gateway.mode if config.gateway.backend == "sim" else f"{config.gateway.backend}, {config.gateway.mode}"
-        print(f"{service}: running as {config.ns}/{config.robot} ({clock})", flush=True)
+        names = getattr(node, "names", None)  # a composed process says what it runs beside its own service
+        also = f" with {', '.join(names)} in this process" if names else ""
+        print(f"{service}: running as {config.ns}/{config.robot} ({clock}){also}", flush=True)
         stop.wait()
         if hasattr(node, "stop"):
             node.stop()
@@ -101,3 +103,15 @@ def run_service(service: str, build: Callable[[Any, StackConfig, argparse.Namesp
     finally:
         if bus is not None:
             bus.close()
+
+
+def sleep_until(deadline_ns: int, spin_ns: int = 200_000) -> None:
+    """Wait until ``deadline_ns`` (``time.perf_counter_ns`` clock): sleep most of the way, then spin the last
+    ``spin_ns``, because an idle vCPU here takes tens to hundreds of microseconds to wake from a sleep."""
+    import time
+
+    remaining = deadline_ns - time.perf_counter_ns()
+    if remaining > spin_ns + 100_000:
+        time.sleep((remaining - spin_ns) * 1e-9)
+    while time.perf_counter_ns() < deadline_ns:
+        pass

@@ -19,7 +19,7 @@ from services.impctl import cli
 from services.playback.replay import Replayer, ReplayOptions, output_key
 from services.playback.rerun import rerun
 from services.playback.source import open_recording
-from services.recorder.composed import record_composed_session
+from services.composed import record_composed_session
 from services.scenario.core import load_script
 
 SCRIPT = """

@@ -13,7 +13,7 @@ from mcap.writer import Writer
 from common.config import StackConfig
 from services.impctl import cli
 from services.playback.source import open_recording
-from services.recorder.composed import record_composed_session
+from services.composed import record_composed_session
 from services.recorder.schemas import message_schema
 
 ROOT = Path(__file__).resolve().parents[1]

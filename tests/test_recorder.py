@@ -24,7 +24,7 @@ from common.registry import KEY_TYPES
 from services.impctl import cli
 from services.playback.recover import recover
 from services.playback.source import open_recording
-from services.recorder.composed import record_composed_session
+from services.composed import record_composed_session
 from services.recorder.node import RecorderNode
 from services.recorder.schemas import message_schema
 from services.recorder.stats import Header, SessionStats

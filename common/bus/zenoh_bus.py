@@ -53,7 +53,7 @@ class ZenohBus(Bus):
         except zenoh.ZError as exc:
             raise BusError(
                 f"cannot reach the zenoh router at {self.bus_config.endpoint} ({exc}): "
-                "start it with `impctl sim` or `python -m services.router`, or set [bus] endpoint"
+                "start it with `impctl up` or `python -m services.router`, or set [bus] endpoint"
             ) from None
         self._declared: list[object] = []
         self._lock = threading.Lock()
@@ -75,13 +75,15 @@ class ZenohBus(Bus):
         self._declared.append(pub)
         return pub.put
 
-    def subscribe(self, key_expr: str, callback: Callback) -> None:
+    def subscribe(self, key_expr: str, callback: Callback, *, remote_only: bool = False) -> None:
+        """``remote_only``: samples from other sessions only (this session's own puts are not seen)."""
         def on_sample(sample: zenoh.Sample) -> None:
             callback(str(sample.key_expr), sample.payload.to_bytes())
 
-        self._declared.append(self.session.declare_subscriber(key_expr, on_sample))
+        origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+        self._declared.append(self.session.declare_subscriber(key_expr, on_sample, allowed_origin=origin))
 
-    def queryable(self, key: str, handler: QueryHandler) -> None:
+    def queryable(self, key: str, handler: QueryHandler, *, remote_only: bool = False) -> None:
         def on_query(query: zenoh.Query) -> None:
             payload = query.payload.to_bytes() if query.payload is not None else None
             try:
@@ -91,7 +93,8 @@ class ZenohBus(Bus):
                 return
             query.reply(key, reply, encoding=zenoh.Encoding.APPLICATION_JSON)
 
-        self._declared.append(self.session.declare_queryable(key, on_query))
+        origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
+        self._declared.append(self.session.declare_queryable(key, on_query, allowed_origin=origin))
 
     def get(self, key_expr: str, payload: bytes | None = None, timeout_s: float = 2.0) -> list[tuple[str, bytes, bool]]:
         out = []

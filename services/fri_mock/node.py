@@ -22,6 +22,7 @@ from common.keys import Keys
 from common.messages import FriMockControl
 from services.fri_mock.core import SOURCE, MockController
 from services.gateway.node import take_perturbation
+from services.runtime import sleep_until
 
 STATUS_INTERVAL_NS = 250_000_000
 
@@ -121,7 +122,7 @@ class FriMockNode:
                 with self._lock:
                     self.core.overruns += (now - start) // period - k
                 start, k = now, 0
-            _sleep_until(start + k * period)
+            sleep_until(start + k * period)
 
     def _recv_loop(self) -> None:
         while not self._stop.is_set():
@@ -155,12 +156,3 @@ class FriMockNode:
         for thread in self._threads:
             thread.join(timeout=2.0)
         self.sock.close()
-
-
-def _sleep_until(deadline_ns: int) -> None:
-    """Sleep most of the way, then spin the last 200 us: an idle vCPU takes long to wake here."""
-    remaining = deadline_ns - time.perf_counter_ns()
-    if remaining > 300_000:
-        time.sleep((remaining - 200_000) * 1e-9)
-    while time.perf_counter_ns() < deadline_ns:
-        pass

@@ -1,12 +1,28 @@
 """``python -m services.gateway``: the robot on the bus; ``[gateway] backend`` picks the simulated robot
-(MuJoCo, ``sim``) or a real one over KUKA FRI (``fri``, also what fri-mock emulates)."""
+(MuJoCo, ``sim``) or a real one over KUKA FRI (``fri``, also what fri-mock emulates).
+
+``--layout composed`` makes this the robot process of the composed layout: the gateway, the controller, the
+trajectory generator and the FT estimator in one process on the in-process bus, every key still on zenoh
+(``services.composed.robot_process``). ``split`` (the default of this command) runs the gateway alone.
+"""
 
 import sys
 
 from services.runtime import run_service
 
+LAYOUTS = ("split", "composed")
+
+
+def _layout(parser) -> None:
+    parser.add_argument("--layout", choices=LAYOUTS, default="split",
+                        help="composed: also run the controller, trajectory generator and FT estimator in this process")
+
 
 def _build(bus, config, args):
+    if args.layout == "composed":
+        from services.composed import robot_process
+
+        return robot_process(bus, config)
     if config.gateway.backend == "fri":
         from services.gateway.fri_node import FriGatewayNode
 
@@ -17,4 +33,4 @@ def _build(bus, config, args):
 
 
 if __name__ == "__main__":
-    sys.exit(run_service("gateway", _build))
+    sys.exit(run_service("gateway", _build, extra=_layout))

@@ -150,6 +150,7 @@ class FriGatewayCore:
         self._vmax = [float(v) for v in VELOCITY_LIMIT_RAD_S]
         self._tau_max = [float(v) for v in self.cfg.torque_limit_nm]
         self._msg = pb.MonitoringMessage()
+        self._taken = self._msg
         self._reply = pb.CommandMessage()
         self._reply.header.message_id = COMMAND_MESSAGE_ID
         self.robot = _Robot()
@@ -189,6 +190,8 @@ class FriGatewayCore:
         self._reported: dict[str, int | str] = {}
         self._book_pending = False
         self.events: list[Event] = []
+        self._poses: tuple[Pose, Pose] | None = None
+        self._poses_of: list[float] | None = None
 
     # -- events -----------------------------------------------------------------------------------------
 
@@ -248,6 +251,14 @@ class FriGatewayCore:
         ``dropped``: datagrams of a backlog the node skipped just before this one (not counted as lost).
         A rejected datagram changes nothing but the rejection count and an event.
         """
+        if not self.take_datagram(data, now_ns, dropped):
+            return None
+        return self.reply(now_ns)
+
+    def take_datagram(self, data: bytes, now_ns: int, dropped: int = 0) -> bool:
+        """The first half of ``on_datagram``: check and accept the message (False: rejected, nothing changed).
+        Between the halves ``state()`` already describes it, so a command computed from that state can be
+        submitted and carried by the reply that ``reply`` then builds."""
         self._bookkeep()  # of the previous message, before its parse is overwritten
         self._replied = False
         self.accepted = False
@@ -257,14 +268,19 @@ class FriGatewayCore:
         except FriWireError as exc:
             self.rejected += 1
             self._emit("error", "fri_rejected", f"monitoring datagram rejected: {exc}; not answered", now_ns=now_ns)
-            return None
+            return False
         self._last_rx_ns = now_ns
         if self._silent:
             self._silent = False
             self._emit("info", "fri_traffic", "monitoring messages arrive again")
         self._accept(msg, parsed, dropped)
+        self._taken = msg
         self.accepted = True
-        reply = self._build_reply(msg, now_ns)
+        return True
+
+    def reply(self, now_ns: int) -> bytes | None:
+        """The second half of ``on_datagram``: the reply to the message just taken, or None (IDLE, skipped)."""
+        reply = self._build_reply(self._taken, now_ns)
         self._have_state = self.robot.q is not None
         return reply
 
@@ -594,7 +610,9 @@ class FriGatewayCore:
             return None
         zeros = [0.0] * N_JOINTS
         if self.kinematics is not None:
-            flange, tool = self.kinematics.poses(r.q)
+            if self._poses_of is not r.q:  # once per message, also when asked before and after the reply
+                self._poses, self._poses_of = self.kinematics.poses(r.q), r.q
+            flange, tool = self._poses
         else:
             flange = tool = Pose([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
         sign = float(self.cfg.external_torque_sign)

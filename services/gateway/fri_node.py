@@ -7,6 +7,12 @@ controller's commands arrive on zenoh's thread and only replace the newest comma
 Arrival times are the kernel's receive timestamps (SO_TIMESTAMPNS), so the reply latency in
 ``RobotState.fri.reply_latency_us`` includes waking this thread.
 
+Composed with the controller (``answer``), the command is computed inside the reply path: each accepted
+monitoring message becomes a robot state, ``answer`` turns that state into the controller's command, and the
+reply carries it, so every reply answers the very state it replies to; the state is published after the
+reply, as always. The safety rules do not change (start guard, stale timeout, holds, ramp, clamp): the
+command just arrives with no age. ``robot/command`` from the bus is then not taken (one controller).
+
 Inputs: ``robot/command`` (the controller), ``gateway/resume`` (put, or a confirming get that answers
 ``{"accepted": ..., "message": ...}`` or an error). Outputs: ``robot/state``, ``events``; gets on
 ``gateway/config`` answer the ``[fri]`` section. Ready when the liveliness token ``@alive/gateway`` appears.
@@ -23,22 +29,28 @@ import struct
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 from common.bus import Bus, serve_input
 from common.codec import InvalidMessage, decode, encode
 from common.config import StackConfig
 from common.events import EventSink
 from common.keys import Keys
-from common.messages import FriResume, JointTorqueCommand
+from common.messages import FriResume, JointTorqueCommand, RobotState
 from services.gateway.fri_core import SOURCE, FriGatewayCore, PinocchioKinematics
 
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _ANCILLARY = socket.CMSG_SPACE(16)
 
 
+Answer = Callable[[RobotState], "JointTorqueCommand | None"]
+"""A state in, the controller's command for it out (None: no command for this state)."""
+
+
 class FriGatewayNode:
-    def __init__(self, bus: Bus, config: StackConfig) -> None:
+    def __init__(self, bus: Bus, config: StackConfig, *, answer: Answer | None = None) -> None:
         self.config = config
+        self.answer = answer
         self.cfg = config.fri
         self.keys = Keys(config.ns, config.robot)
         self.core = FriGatewayCore(config.fri, PinocchioKinematics(config.tool))
@@ -68,7 +80,8 @@ class FriGatewayNode:
         self._out_dropped = 0
         self._publisher: threading.Thread | None = None
         self._put_state = bus.publisher(self.keys.state, control=True)
-        bus.subscribe(self.keys.command, self._on_command)
+        if answer is None:
+            bus.subscribe(self.keys.command, self._on_command)
         serve_input(bus, self.keys.gateway_resume, self._resume)
         bus.queryable(self.keys.key("gateway", "config"), lambda k, p: encode(self.cfg))
         bus.declare_token(self.keys.alive(SOURCE))
@@ -191,7 +204,7 @@ class FriGatewayNode:
             self._hand_over(None, events)
             return
         with self._lock:
-            reply = core.on_datagram(data, now, dropped)
+            reply = self._answer(data, now, dropped) if self.answer is not None else core.on_datagram(data, now, dropped)
             if reply is not None:
                 try:
                     self.sock.sendto(reply, addr)
@@ -201,6 +214,24 @@ class FriGatewayNode:
             state = core.state() if core.accepted else None
             events = core.drain_events()
         self._hand_over(state, events)
+
+    def _answer(self, data: bytes, now_ns: int, dropped: int) -> bytes | None:
+        """The reply path with the controller in it: take the message, compute the command from its state,
+        then build the reply that carries it."""
+        core = self.core
+        if not core.take_datagram(data, now_ns, dropped):
+            return None
+        state = core.state()
+        if state is not None:
+            try:
+                command = self.answer(state)
+            except Exception as exc:  # noqa: BLE001 - no command for this state: the stale rule holds the arm
+                command = None
+                core._emit("error", "fri_controller_failed", f"the controller failed on step {state.seq}: "
+                           f"{type(exc).__name__}: {exc}", now_ns=now_ns)
+            if command is not None:
+                core.submit_command(command, self.keys.command)
+        return core.reply(now_ns)
 
     def _hand_over(self, state, events) -> None:
         """To the publisher thread: a congested bus (publishers block rather than drop) must never hold up the

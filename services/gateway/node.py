@@ -23,6 +23,7 @@ from common.keys import Keys
 from common.messages import JointTorqueCommand, Perturbation, TickAck
 from services.gateway.sim_core import SOURCE, PerturbationRejected, SimRobot
 from services.gateway.watchdog import CommandSupervisor
+from services.runtime import sleep_until
 
 
 def take_perturbation(events: EventSink, lock, submit: Callable[[Perturbation], list[str]], key: str, payload: bytes) -> None:
@@ -96,14 +97,29 @@ class GatewayNode:
 
     # -- lockstep -----------------------------------------------------------------------------------
 
-    def _publish_locked(self) -> None:
+    def _encode_locked(self) -> tuple[bytes, bytes]:
         counts = self.supervisor.counts
-        self._put_state(encode(self.sim.state(self.gateway.mode, self.supervisor.holding, counts)))
-        self._put_truth(encode(self.sim.truth()))
+        return encode(self.sim.state(self.gateway.mode, self.supervisor.holding, counts)), encode(self.sim.truth())
+
+    def _send(self, payloads: tuple[bytes, bytes]) -> None:
+        self._put_state(payloads[0])
+        self._put_truth(payloads[1])
+
+    def _publish_locked(self) -> None:
+        self._send(self._encode_locked())
+
+    def _publish(self) -> None:
+        """Publish the current state without holding the lock while it is delivered: on the in-process bus
+        the whole lockstep session runs inside the first publication, and inputs must still get in."""
+        with self._lock:
+            payloads = self._encode_locked()
+        self._send(payloads)
 
     def _try_step_locked(self) -> None:
         command = self._command
         if command is None or command.seq != self.sim.seq or not self.participants <= self._acks:
+            return
+        if self._stop.is_set():
             return
         if self.stop_at_seq is not None and self.sim.seq >= self.stop_at_seq:
             return
@@ -114,12 +130,14 @@ class GatewayNode:
         self._publish_locked()
 
     def _kick_loop(self) -> None:
+        self._publish()  # the clock's first state
         warned = False
         while not self._stop.wait(0.2):
+            payloads = None
             with self._lock:
                 idle = time.monotonic() - self._last_progress
                 if idle > 0.2:
-                    self._publish_locked()  # same seq again: answered, not stepped twice
+                    payloads = self._encode_locked()  # same seq again: answered, not stepped twice
                 if idle > self.gateway.lockstep_stall_warning_s and not warned:
                     waiting = sorted({"controller"} | (self.participants - self._acks))
                     self.events.emit("warning", "lockstep_waiting",
@@ -127,6 +145,8 @@ class GatewayNode:
                     warned = True
                 elif idle <= 0.2:
                     warned = False
+            if payloads is not None:
+                self._send(payloads)
 
     # -- realtime -----------------------------------------------------------------------------------
 
@@ -175,18 +195,17 @@ class GatewayNode:
                 # Far behind (the machine stalled): re-anchor the schedule instead of racing to catch up.
                 start, k = now, 0
                 continue
-            _sleep_until(next_deadline)
+            sleep_until(next_deadline)
 
     # -- lifecycle ----------------------------------------------------------------------------------
 
     def start(self, *, background: bool = True) -> None:
         """Start the clock. ``background=False`` (lockstep on the in-process bus) runs the session
         in this call, until ``stop_at_seq``."""
-        if self.gateway.mode == "lockstep":
-            with self._lock:
-                self._publish_locked()
         if not background:
-            if self.gateway.mode == "realtime":
+            if self.gateway.mode == "lockstep":
+                self._publish()
+            else:
                 self._realtime_loop()
             return
         target = self._kick_loop if self.gateway.mode == "lockstep" else self._realtime_loop
@@ -200,12 +219,3 @@ class GatewayNode:
             self._cond.notify_all()
         for thread in self._threads:
             thread.join(timeout=2.0)
-
-
-def _sleep_until(deadline_ns: int) -> None:
-    """Sleep most of the way, then spin the last 200 us: an idle vCPU takes long to wake here."""
-    remaining = deadline_ns - time.perf_counter_ns()
-    if remaining > 300_000:
-        time.sleep((remaining - 200_000) * 1e-9)
-    while time.perf_counter_ns() < deadline_ns:
-        pass

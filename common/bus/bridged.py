@@ -1,0 +1,177 @@
+"""The in-process bus with every key also on zenoh: several cores in one process that the rest of the
+stack sees exactly as separate services.
+
+Inside the process a put reaches the other cores at once, synchronously, as on ``LocalBus`` (a put made
+while another is being delivered is queued behind it, so a chain state -> command -> state runs as a loop
+in one thread and in order of publication). Every put is also published on zenoh, on the same key with
+the same payload, before it is delivered here. From outside, puts on the keys the cores subscribe to are
+delivered here as if they had been published inside (zenoh's own echo of this session's puts is refused,
+so nothing arrives twice), gets reach the cores' queryables, and the liveliness tokens are zenoh's.
+
+A get made inside the process and answered inside it carries its payload to zenoh as a put on the same
+key: a zenoh get costs about 0.3 ms of CPU here, too much for the lockstep hand-off of a reference on
+every step, and a recorder sees the input either way (re-runs treat puts and confirming gets alike).
+
+Threads: deliveries run on the thread that put first (the control loop, or the FRI socket thread); samples
+from zenoh are handed to a small inbox thread unless a delivery is under way, which then takes them, so a
+long lockstep chain never runs on one of zenoh's threads. With ``deferred`` the zenoh side of every put
+is done by an outbox thread, so a congested transport (control keys block rather than drop) never delays
+the control loop; the outbox keeps at most ``outbox_limit`` puts and counts those it had to drop.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+from collections.abc import Callable
+
+from common.bus.base import Bus, Callback, Publisher, QueryHandler, key_matches
+from common.bus.local import LocalBus
+
+Target = Callback | None
+"""One subscriber (a sample from zenoh, for the subscription it came through), or None: all that match."""
+
+
+class BridgedBus(LocalBus):
+    def __init__(self, remote: Bus, *, deferred: bool = False, outbox_limit: int = 5000) -> None:
+        super().__init__()
+        self.remote = remote
+        self._lock = threading.Lock()
+        self._items: collections.deque[tuple[str, bytes, Target]] = collections.deque()
+        self._busy = False
+        self._remote_puts: dict[str, Publisher] = {}
+        self._stop = threading.Event()
+        self._inbox: collections.deque[tuple[str, bytes, Target]] = collections.deque()
+        self._inbox_ready = threading.Event()
+        self._threads = [threading.Thread(target=self._inbox_loop, name="bus-inbox", daemon=True)]
+        self.outbox_limit = outbox_limit
+        self.outbox_dropped = 0
+        self._outbox: collections.deque[tuple[Callable[[bytes], None], bytes]] | None = None
+        if deferred:
+            self._outbox = collections.deque()
+            self._outbox_ready = threading.Event()
+            self._threads.append(threading.Thread(target=self._outbox_loop, name="bus-outbox", daemon=True))
+        for thread in self._threads:
+            thread.start()
+
+    # -- publishing -----------------------------------------------------------------------------------
+
+    def publisher(self, key: str, *, control: bool = False) -> Publisher:
+        remote = self._remote_put(key, control)
+
+        def put(payload: bytes) -> None:
+            self._send(remote, payload)
+            self._deliver(key, payload, None)
+
+        return put
+
+    def put(self, key: str, payload: bytes) -> None:
+        self._send(self._remote_put(key, True), payload)
+        self._deliver(key, payload, None)
+
+    def _remote_put(self, key: str, control: bool) -> Publisher:
+        put = self._remote_puts.get(key)
+        if put is None:
+            put = self._remote_puts[key] = self.remote.publisher(key, control=control)
+        return put
+
+    def _send(self, remote: Publisher, payload: bytes) -> None:
+        if self._outbox is None:
+            remote(payload)
+            return
+        self._outbox.append((remote, payload))
+        if len(self._outbox) > self.outbox_limit:
+            self._outbox.popleft()
+            self.outbox_dropped += 1
+        self._outbox_ready.set()
+
+    def _outbox_loop(self) -> None:
+        assert self._outbox is not None
+        while not self._stop.is_set():
+            self._outbox_ready.wait(0.2)
+            self._outbox_ready.clear()
+            while self._outbox:
+                remote, payload = self._outbox.popleft()
+                try:
+                    remote(payload)
+                except Exception:  # noqa: BLE001 - a closing session at shutdown; the cores go on
+                    if self._stop.is_set():
+                        return
+
+    # -- delivering inside the process ----------------------------------------------------------------
+
+    def _deliver(self, key: str, payload: bytes, target: Target) -> None:
+        with self._lock:
+            self._items.append((key, payload, target))
+            if self._busy:
+                return  # the thread delivering now takes it, after what it has in hand
+            self._busy = True
+        try:
+            while True:
+                with self._lock:
+                    if not self._items:
+                        self._busy = False
+                        return
+                    k, p, target = self._items.popleft()
+                if target is not None:
+                    target(k, p)
+                    continue
+                for expr, callback in list(self._subscribers):
+                    if key_matches(expr, k):
+                        callback(k, p)
+        except BaseException:
+            with self._lock:
+                self._busy = False
+            raise
+
+    def subscribe(self, key_expr: str, callback: Callback) -> None:
+        super().subscribe(key_expr, callback)
+        self.remote.subscribe(key_expr, lambda k, p: self._from_remote(k, p, callback), remote_only=True)
+
+    def _from_remote(self, key: str, payload: bytes, target: Callback) -> None:
+        with self._lock:
+            if self._busy:
+                self._items.append((key, payload, target))
+                return
+            self._inbox.append((key, payload, target))
+        self._inbox_ready.set()
+
+    def _inbox_loop(self) -> None:
+        while not self._stop.is_set():
+            self._inbox_ready.wait(0.2)
+            self._inbox_ready.clear()
+            while self._inbox and not self._stop.is_set():
+                self._deliver(*self._inbox.popleft())
+
+    # -- queries and liveliness -----------------------------------------------------------------------
+
+    def queryable(self, key: str, handler: QueryHandler) -> None:
+        super().queryable(key, handler)
+        self.remote.queryable(key, handler, remote_only=True)
+
+    def get(self, key_expr: str, payload: bytes | None = None, timeout_s: float = 2.0) -> list[tuple[str, bytes, bool]]:
+        if not any(key_matches(key_expr, key) for key, _ in self._queryables):
+            return self.remote.get(key_expr, payload, timeout_s)
+        if payload:
+            self._send(self._remote_put(key_expr, True), payload)
+        return super().get(key_expr, payload, timeout_s)
+
+    def declare_token(self, key: str) -> None:
+        super().declare_token(key)
+        self.remote.declare_token(key)
+
+    def alive(self, key_expr: str, timeout_s: float = 1.0) -> list[str]:
+        return self.remote.alive(key_expr, timeout_s)
+
+    def close(self) -> None:
+        """Stop the threads and close both sides (the zenoh session too)."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._inbox_ready.set()
+        if self._outbox is not None:
+            self._outbox_ready.set()
+        for thread in self._threads:
+            thread.join(timeout=2.0)
+        self.remote.close()
+        super().close()
