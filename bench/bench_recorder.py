@@ -388,10 +388,10 @@ def replay_timing(source: Path, workdir: Path, window_s: float) -> dict:
 
 def diff_sessions(workdir: Path, steps: int) -> dict:
     from common.config import StackConfig
+    from services.composed import record_composed_session
     from services.playback.diff import DiffOptions, diff_files
     from services.playback.plot import write_plot
     from services.playback.rerun import rerun
-    from services.composed import record_composed_session
     from services.scenario.core import load_script
 
     config = msgspec.convert({"gateway": {"lockstep_participants": ["scenario"]}}, StackConfig)

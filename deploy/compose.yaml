@@ -11,6 +11,10 @@
 #
 #   IMP_ROBOT       sim | fri | fri-mock: which robot config of deploy/robots/ (default sim)
 #   IMP_MODE        lockstep | realtime | config (keep the robot config's mode; default)
+#   IMP_LAYOUT      composed (default) | split: composed runs the gateway, controller, trajectory generator and
+#                   FT estimator in one robot process (the gateway service), every key still on zenoh; split
+#                   runs one process per service and needs the profile of that name as well:
+#                   IMP_LAYOUT=split docker compose -f deploy/compose.yaml --profile split up  (impctl up --layout split)
 #   IMP_NS, IMP_NAME    key namespace and robot name (default lab, iiwa)
 #   IMP_ENDPOINT    where services find the router (default tcp/router:7447)
 #   IMP_LISTEN      where the router listens (default tcp/0.0.0.0:7447)
@@ -90,6 +94,7 @@ services:
     command: ["python", "-m", "services.gateway", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
               "--mode", "${IMP_MODE:-config}", "--lockstep-participants", "${IMP_PARTICIPANTS:-trajectory}",
+              "--layout", "${IMP_LAYOUT:-composed}",
               "--set", "fri.port=${IMP_FRI_PORT:-30200}", "--set", "fri.bind_address=${IMP_FRI_BIND:-0.0.0.0}",
               "--set", "fri.controller_address=${IMP_FRI_ADDRESS:-}"]
     # The FRI backend answers the robot controller on UDP 30200 (host network for a real robot).
@@ -107,6 +112,7 @@ services:
 
   controller:
     <<: *service
+    profiles: ["split"]  # in the composed layout the gateway service runs it
     command: ["python", "-m", "services.controller", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
               "--mode", "${IMP_MODE:-config}"]
@@ -120,6 +126,7 @@ services:
 
   trajectory:
     <<: *service
+    profiles: ["split"]  # in the composed layout the gateway service runs it
     command: ["python", "-m", "services.trajectory", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
               "--mode", "${IMP_MODE:-config}", "--lockstep-participants", "${IMP_PARTICIPANTS:-trajectory}"]
@@ -133,6 +140,7 @@ services:
 
   ft_estimator:
     <<: *service
+    profiles: ["split"]  # in the composed layout the gateway service runs it
     command: ["python", "-m", "services.ft_estimator", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
               "--mode", "${IMP_MODE:-config}"]

@@ -16,6 +16,8 @@ from services.impctl.compose import ComposeError, interpolate, load_compose
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "deploy" / "compose.yaml"
 SERVICES = {"router", "gateway", "controller", "trajectory", "ft_estimator", "recorder"}
+SPLIT = {"controller", "trajectory", "ft_estimator"}
+"""Run by the gateway service (the robot process) in the composed layout; their own services with profile split."""
 
 
 def test_compose_file_passes_the_compose_spec_validator():
@@ -34,9 +36,10 @@ def test_a_broken_compose_file_fails_the_validator(tmp_path):
 
 
 def test_every_service_of_the_stack_is_in_the_file_and_impctl_up_starts_it():
-    deployment = load_compose(COMPOSE, {})
+    assert set(load_compose(COMPOSE, {}).order) == SERVICES - SPLIT  # the composed layout
+    deployment = load_compose(COMPOSE, {"IMP_LAYOUT": "split"}, {"split"})
     assert set(deployment.order) == SERVICES
-    with_mock = load_compose(COMPOSE, {}, {"fri-mock"})
+    with_mock = load_compose(COMPOSE, {}, {"fri-mock", "split"})
     assert set(with_mock.order) == SERVICES | {"fri_mock"}
     for name, spec in with_mock.services.items():
         assert spec.command[:2] == ["python", "-m"], name
@@ -58,12 +61,14 @@ def test_defaults_are_the_container_deployment_and_variables_override_them():
     assert gateway[gateway.index("--endpoint") + 1] == "tcp/router:7447"
     assert gateway[gateway.index("--config") + 1] == "/app/deploy/robots/sim.toml"
     assert inside.services["gateway"].health.alive == "lab/iiwa/@alive/gateway"
+    assert gateway[gateway.index("--layout") + 1] == "composed"
     local = load_compose(COMPOSE, {"IMP_ENDPOINT": "tcp/127.0.0.1:9000", "IMP_ROBOT": "fri-mock", "IMP_NAME": "left",
-                                   "IMP_CONFIG_DIR": "/cfg", "IMP_MODE": "realtime"})
+                                   "IMP_CONFIG_DIR": "/cfg", "IMP_MODE": "realtime", "IMP_LAYOUT": "split"}, {"split"})
     gateway = local.services["gateway"].command
     assert gateway[gateway.index("--endpoint") + 1] == "tcp/127.0.0.1:9000"
     assert gateway[gateway.index("--config") + 1] == "/cfg/fri-mock.toml"
     assert gateway[gateway.index("--robot") + 1] == "left" and gateway[gateway.index("--mode") + 1] == "realtime"
+    assert gateway[gateway.index("--layout") + 1] == "split"
     assert local.services["controller"].health.alive == "lab/left/@alive/controller"
 
 

@@ -28,7 +28,7 @@ from common.config import WORKING_POSE_RAD
 from common.messages import ControllerConfig, Pose, RobotState
 from services.impctl import build, cli, render
 from services.impctl.client import SubmitResult, summarize_state
-from services.impctl.launcher import SimOptions, port_in_use, run_sim
+from services.impctl.launcher import port_in_use
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOL_DOWN = [0.0, 0.0, 1.0, 0.0]  # tool z axis pointing down: 180 deg about the base y axis
@@ -219,28 +219,38 @@ def test_unreachable_router_is_one_line_and_exit_1(capsys):
     port = free_port()
     assert cli.main(["--endpoint", f"tcp/127.0.0.1:{port}", "status"]) == 1
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "cannot reach the zenoh router" in err and "impctl sim" in err
+    assert err.count("\n") == 1 and "cannot reach the zenoh router" in err and "impctl up" in err
 
 
-def test_sim_reports_a_port_in_use(capsys):
+def test_sim_reports_a_port_in_use(tmp_path, capsys):
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         sock.listen()
         port = sock.getsockname()[1]
         assert port_in_use(port)
-        assert run_sim(SimOptions(port=port, json=True), install_signals=False) == 1
+        assert cli.main(["sim", "--port", str(port), "--json", "--state-dir", str(tmp_path)]) == 1
     captured = capsys.readouterr()
     assert captured.err.count("\n") == 1 and f"port {port} on 127.0.0.1 is already in use" in captured.err
-    assert "--port" in captured.err
-    assert json.loads(captured.out) == {"event": "stopped", "children": {}, "exit_code": 1}
+    assert "--port" in captured.err and captured.out == ""
 
 
 def test_sim_reports_a_bad_config(tmp_path, capsys):
-    path = tmp_path / "bad.toml"
-    path.write_text('[gateway]\nmode = "fast"\n')
-    assert cli.main(["sim", "--config", str(path), "--port", str(free_port())]) == 1
+    (tmp_path / "sim.toml").write_text('[gateway]\nmode = "fast"\n')
+    assert cli.main(["sim", "--config-dir", str(tmp_path), "--port", str(free_port()), "--state-dir",
+                     str(tmp_path / "state")]) == 1
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "bad.toml" in err and "gateway.mode" in err
+    assert err.count("\n") == 1 and "sim.toml" in err and "gateway.mode" in err
+
+
+def test_sim_is_up_without_the_recorder(tmp_path):
+    from services.impctl.cmd_up import without
+    from services.impctl.compose import ComposeError, load_compose
+
+    deployment = without(load_compose(ROOT / "deploy" / "compose.yaml", {}, {"split"}), ["recorder"])
+    assert "recorder" not in deployment.order and "recorder" not in deployment.services["gateway"].depends_on
+    assert deployment.order[:2] == ["router", "gateway"]
+    with pytest.raises(ComposeError, match="--without nobody: no such service"):
+        without(load_compose(ROOT / "deploy" / "compose.yaml", {}), ["nobody"])
 
 
 # -- processes --------------------------------------------------------------------------------------
@@ -314,17 +324,17 @@ class Lines:
 
 
 @pytest.mark.slow
-def test_sim_end_to_end():
+def test_sim_end_to_end(tmp_path):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     env = _env(IMP_ENDPOINT=endpoint)
     launcher = subprocess.Popen([sys.executable, "-m", "services.impctl", "sim", "--port", str(port), "--duration", "25",
-                                 "--mode", "lockstep"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                cwd=ROOT, env=env)
+                                 "--mode", "lockstep", "--state-dir", str(tmp_path / "state")], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
     pids: list[int] = []
     lines = Lines(launcher)
     try:
-        up = lines.wait_for(r"pids: router (\d+), gateway (\d+), controller (\d+)", timeout=40)
+        up = lines.wait_for(r"pids: router (\d+), gateway (\d+); Ctrl-C", timeout=60)
         pids = [int(p) for p in up.groups()]
         assert all(_alive(pid) for pid in pids)
 
@@ -380,7 +390,7 @@ def test_sim_end_to_end():
 
         launcher.send_signal(signal.SIGINT)
         assert launcher.wait(timeout=30) == 0
-        lines.wait_for(r"impctl sim: stopped", timeout=5)
+        lines.wait_for(r"impctl up: stopped", timeout=5)
         assert not [pid for pid in pids if _alive(pid)]
     finally:
         if launcher.poll() is None:
@@ -416,31 +426,34 @@ def test_commands_without_services_and_a_service_that_does_not_come_up(tmp_path)
         router_lines.close()
 
     # A controller that never declares its token: the launcher names it, shows its stderr, stops the rest.
-    wrapper = tmp_path / "python"
-    wrapper.write_text(
-        "#!/bin/sh\n"
-        'if [ "$2" = "services.controller" ]; then\n'
-        f"  exec {sys.executable} -c 'import sys, time; print(\"cannot load the model (simulated)\", file=sys.stderr); "
-        "time.sleep(60)'\n"
-        "fi\n"
-        f'exec {sys.executable} "$@"\n'
-    )
-    wrapper.chmod(0o755)
-    code = ("import sys; from services.impctl.launcher import SimOptions, run_sim; "
-            f"sys.exit(run_sim(SimOptions(port={free_port()}, python={str(wrapper)!r}, start_timeout_s=4, grace_s=1, "
-            "json=True)))")
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, env=_env(), timeout=60)
+    compose = tmp_path / "compose.yaml"
+    compose.write_text("""
+services:
+  router:
+    command: ["python", "-m", "services.router", "--listen", "${IMP_LISTEN}"]
+    healthcheck:
+      test: ["CMD", "python", "-m", "services.health", "--listen", "${IMP_LISTEN}"]
+  controller:
+    command: ["python", "-c", "import sys, time; print('cannot load the model (simulated)', file=sys.stderr); time.sleep(60)"]
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-m", "services.health", "--endpoint", "${IMP_ENDPOINT}", "--alive", "lab/iiwa/@alive/controller"]
+""")
+    result = impctl("sim", "-f", str(compose), "--port", str(free_port()), "--start-timeout", "4", "--json",
+                    "--state-dir", str(tmp_path / "state"), timeout=60)
     assert result.returncode == 1
-    assert "impctl sim: controller did not come up within 4 s" in result.stderr
+    assert "impctl up: controller did not come up within 4 s" in result.stderr
     assert "    cannot load the model (simulated)" in result.stderr
     # The launcher's own lines are one-line messages; the rest is the children's output, echoed with a prefix.
     own = [line for line in result.stderr.splitlines() if not line.startswith(("[", "    "))]
-    assert own and all(line.startswith("impctl sim: ") for line in own), own
+    assert own and all(line.startswith("impctl up: ") for line in own), own
     stopped = json.loads(result.stdout.strip().splitlines()[-1])
     assert stopped["event"] == "stopped" and stopped["exit_code"] == 1
-    pids = [child["pid"] for child in stopped["children"].values()]
+    pids = [child["pid"] for child in stopped["services"].values()]
     try:
-        assert sorted(stopped["children"]) == ["controller", "gateway", "router", "trajectory"]
+        assert sorted(stopped["services"]) == ["controller", "router"]
         assert not [pid for pid in pids if _alive(pid)]
     finally:
         _kill_leftovers(pids)

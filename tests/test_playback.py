@@ -15,11 +15,11 @@ from mcap.reader import make_reader
 
 from common.bus import LocalBus
 from common.config import StackConfig
+from services.composed import record_composed_session
 from services.impctl import cli
 from services.playback.replay import Replayer, ReplayOptions, output_key
 from services.playback.rerun import rerun
 from services.playback.source import open_recording
-from services.composed import record_composed_session
 from services.scenario.core import load_script
 
 SCRIPT = """

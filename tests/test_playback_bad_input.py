@@ -11,9 +11,9 @@ import pytest
 from mcap.writer import Writer
 
 from common.config import StackConfig
+from services.composed import record_composed_session
 from services.impctl import cli
 from services.playback.source import open_recording
-from services.composed import record_composed_session
 from services.recorder.schemas import message_schema
 
 ROOT = Path(__file__).resolve().parents[1]

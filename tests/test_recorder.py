@@ -21,10 +21,10 @@ from common.config import StackConfig
 from common.geometry import matrix_from_quat
 from common.messages import JointTorqueCommand, Pose, RobotState
 from common.registry import KEY_TYPES
+from services.composed import record_composed_session
 from services.impctl import cli
 from services.playback.recover import recover
 from services.playback.source import open_recording
-from services.composed import record_composed_session
 from services.recorder.node import RecorderNode
 from services.recorder.schemas import message_schema
 from services.recorder.stats import Header, SessionStats

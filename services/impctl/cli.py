@@ -1,4 +1,4 @@
-"""``impctl``: status, gains, reference, wrench, perturbations and events of a running stack; ``impctl sim``.
+"""``impctl``: status, gains, reference, wrench, perturbations and events of a running stack; ``impctl up`` launches one.
 
 Every command prints a table or a line for people, or JSON on stdout with ``--json``. An error a
 person must act on is one line on stderr and a non-zero exit: 1 for errors and rejections, 2 for
@@ -12,7 +12,6 @@ import importlib
 import json
 import os
 import queue
-import re
 import sys
 import time
 from typing import Any
@@ -55,16 +54,6 @@ def _positive(text: str) -> float:
     return value
 
 
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
-    if not 1 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"port {value} is outside 1..65535")
-    return value
-
-
 # -- the parser -------------------------------------------------------------------------------------
 
 
@@ -90,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="impctl",
         description="Command line of the Cartesian impedance stack: inspect and tune a running controller, "
-                    "or launch a local simulation with `impctl sim`.",
+                    "or launch the stack with `impctl up`.",
     )
     _add_globals(parser, suppress=False)
     common = argparse.ArgumentParser(add_help=False)
@@ -167,16 +156,6 @@ def build_parser() -> argparse.ArgumentParser:
     p = command("events", cmd_events, "print events (rejections, warnings, state changes) as they come")
     p.add_argument("--follow", "-f", action="store_true", help="until Ctrl-C (default: for --timeout seconds)")
 
-    p = command("sim", cmd_sim, "launch router, sim gateway and controller as local processes",
-                "Start `python -m services.router`, `services.gateway` and `services.controller` as child processes, "
-                "wait until gateway and controller are alive, print a status line every second until Ctrl-C/SIGTERM "
-                "(or --duration), then stop them in reverse order.")
-    p.add_argument("--config", metavar="FILE", help="session config (TOML) for gateway and controller")
-    p.add_argument("--mode", choices=["lockstep", "realtime"], help="clock mode (default: from the config, lockstep)")
-    p.add_argument("--port", type=_port, help="router port on 127.0.0.1 (default: the --endpoint port, 7447)")
-    p.add_argument("--duration", type=_positive, metavar="S", help="stop by itself after S seconds")
-    p.add_argument("--start-timeout", type=_positive, default=30.0, metavar="S",
-                   help="how long services may take to come up (default: %(default)s)")
     for module_name in COMMAND_MODULES:
         importlib.import_module(module_name).register(command)
     return parser
@@ -300,7 +279,7 @@ def cmd_perturb(args: argparse.Namespace, watch_s: float = 0.3) -> int:
     with _client(args) as client:
         if "gateway" not in client.alive():
             raise CliError(f"no gateway is alive on {client.keys.prefix}: perturbations need the simulated robot "
-                           "(start it with `impctl sim`)")
+                           "(start it with `impctl up`)")
         events = client.event_queue()
         client.put(client.keys.perturb, message)
         deadline = time.monotonic() + watch_s
@@ -351,20 +330,6 @@ def cmd_events(args: argparse.Namespace) -> int:
         except KeyboardInterrupt:
             pass  # the way to end --follow
     return 0
-
-
-def _default_port(endpoint: str) -> int:
-    match = re.search(r":(\d+)$", endpoint)
-    return int(match.group(1)) if match else 7447
-
-
-def cmd_sim(args: argparse.Namespace) -> int:
-    from services.impctl.launcher import SimOptions, run_sim
-
-    options = SimOptions(config=args.config, mode=args.mode, port=args.port or _default_port(args.endpoint),
-                         duration_s=args.duration, ns=args.ns, robot=args.robot, start_timeout_s=args.start_timeout,
-                         json=args.json)
-    return run_sim(options)
 
 
 # -- entry point ------------------------------------------------------------------------------------

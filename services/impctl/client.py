@@ -26,7 +26,7 @@ from common.keys import Keys
 from common.messages import ControllerConfig, ControllerStatus, Event, Message, RobotState
 from services.impctl.errors import CliError
 
-START_HINT = "start the stack with `impctl sim` (or check --endpoint/IMP_ENDPOINT, --ns and --robot)"
+START_HINT = "start the stack with `impctl up` (or check --endpoint/IMP_ENDPOINT, --ns and --robot)"
 
 
 @dataclass

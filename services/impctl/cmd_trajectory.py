@@ -30,7 +30,7 @@ from services.impctl import build, render
 from services.impctl.errors import CliError
 
 TERMINAL = TRAJECTORY_END_STATES
-HINT = "start it with `impctl sim` (the trajectory service runs there)"
+HINT = "start it with `impctl up` (the trajectory service runs there)"
 
 
 def _finite(text: str) -> float:

@@ -1,4 +1,9 @@
-"""``impctl up``, ``impctl down``, ``impctl logs``: run deploy/compose.yaml as local processes."""
+"""``impctl up``, ``impctl down``, ``impctl logs``: run deploy/compose.yaml as local processes.
+
+``impctl sim`` is ``impctl up`` for the simulated arm without the recorder (router and the control services).
+``--layout`` picks how the robot's services run: ``composed`` (the default) runs the gateway, controller,
+trajectory generator and FT estimator in one robot process, every key still on zenoh; ``split`` runs one
+process per service (compose profile ``split``)."""
 
 from __future__ import annotations
 
@@ -16,6 +21,7 @@ from services.impctl.launcher import ROOT, LaunchError, port_in_use
 
 DEFAULT_COMPOSE = ROOT / "deploy" / "compose.yaml"
 ROBOTS = ("sim", "fri", "fri-mock")
+LAYOUTS = ("composed", "split")
 
 
 def register(command) -> None:
@@ -23,26 +29,21 @@ def register(command) -> None:
                 "Run the services of a compose file as local processes: start order from depends_on, readiness "
                 "from the health checks (liveliness tokens), restart policies honoured, a live status line, and on "
                 "Ctrl-C or SIGTERM a shutdown in reverse order that lets the recorder finalise. --robot picks the "
-                "robot config deploy/robots/<robot>.toml and enables the compose profile of that name.",
+                "robot config deploy/robots/<robot>.toml and enables the compose profile of that name; --layout "
+                "split enables the profile split.",
                 with_globals=False)
-    p.add_argument("-f", "--file", default=str(DEFAULT_COMPOSE), metavar="COMPOSE", help="compose file (default: %(default)s)")
+    _up_options(p)
     p.add_argument("--robot", choices=ROBOTS, default="sim", help="which robot: simulated, real (FRI) or the FRI emulator")
-    p.add_argument("--mode", choices=["lockstep", "realtime"], help="clock mode (default: the robot config's)")
-    p.add_argument("--ns", default="lab", help="key namespace (default: %(default)s)")
-    p.add_argument("--name", default="iiwa", help="robot name in the keys (default: %(default)s)")
-    p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default: %(default)s)")
     p.add_argument("--address", metavar="IP", help="the robot controller's address (--robot fri): accept FRI from it only")
     p.add_argument("--fri-port", type=int, default=30200, help="UDP port of the FRI gateway (default: %(default)s)")
-    p.add_argument("--profile", action="append", default=[], help="also enable this compose profile (repeatable)")
-    p.add_argument("--config-dir", default=str(ROOT / "deploy" / "robots"), metavar="DIR",
-                   help="where the robot configs are (default: %(default)s)")
-    p.add_argument("--recordings", default=str(ROOT / "recordings"), metavar="DIR", help="where recordings land")
-    p.add_argument("-d", "--detach", action="store_true", help="run in the background; stop with `impctl down`")
-    p.add_argument("--state-dir", default=".impctl", metavar="DIR", help="state and logs of the launch (default: %(default)s)")
-    p.add_argument("--duration", type=float, metavar="S", help="stop by itself after S seconds")
-    p.add_argument("--start-timeout", type=float, default=90.0, metavar="S", help="how long start-up may take")
-    p.add_argument("--json", action="store_true", help="JSON lines on stdout")
-    p.add_argument("--no-echo", action="store_true", help="do not echo the services' output (it is in the logs)")
+    p.add_argument("--without", action="append", default=[], metavar="SERVICE",
+                   help="leave this service of the compose file out (and what waits for it does not wait)")
+
+    p = command("sim", cmd_sim, "`impctl up` for the simulated arm, without the recorder",
+                "The same launch as `impctl up --robot sim --without recorder`: the router and the control services "
+                "of deploy/compose.yaml as local processes.", with_globals=False)
+    _up_options(p)
+    p.set_defaults(robot="sim", address=None, fri_port=30200, without=[])
 
     p = command("down", cmd_down, "stop a launch started with `impctl up --detach`", with_globals=False)
     p.add_argument("--state-dir", default=".impctl", metavar="DIR", help="the launch's state directory (default: %(default)s)")
@@ -57,6 +58,28 @@ def register(command) -> None:
     p.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
 
 
+def _up_options(p: argparse.ArgumentParser) -> None:
+    """The options ``impctl up`` and ``impctl sim`` share."""
+    p.add_argument("-f", "--file", default=str(DEFAULT_COMPOSE), metavar="COMPOSE", help="compose file (default: %(default)s)")
+    p.add_argument("--layout", choices=LAYOUTS, default="composed",
+                   help="composed (default): gateway, controller, trajectory and FT estimator in one robot process; "
+                        "split: one process per service")
+    p.add_argument("--mode", choices=["lockstep", "realtime"], help="clock mode (default: the robot config's)")
+    p.add_argument("--ns", default="lab", help="key namespace (default: %(default)s)")
+    p.add_argument("--name", default="iiwa", help="robot name in the keys (default: %(default)s)")
+    p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default: %(default)s)")
+    p.add_argument("--profile", action="append", default=[], help="also enable this compose profile (repeatable)")
+    p.add_argument("--config-dir", default=str(ROOT / "deploy" / "robots"), metavar="DIR",
+                   help="where the robot configs are (default: %(default)s)")
+    p.add_argument("--recordings", default=str(ROOT / "recordings"), metavar="DIR", help="where recordings land")
+    p.add_argument("-d", "--detach", action="store_true", help="run in the background; stop with `impctl down`")
+    p.add_argument("--state-dir", default=".impctl", metavar="DIR", help="state and logs of the launch (default: %(default)s)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop by itself after S seconds")
+    p.add_argument("--start-timeout", type=float, default=90.0, metavar="S", help="how long start-up may take")
+    p.add_argument("--json", action="store_true", help="JSON lines on stdout")
+    p.add_argument("--no-echo", action="store_true", help="do not echo the services' output (it is in the logs)")
+
+
 def interpolation_env(args: argparse.Namespace) -> dict[str, str]:
     """The variables compose.yaml reads, set for a launch on this machine."""
     endpoint = f"tcp/127.0.0.1:{args.port}"
@@ -64,6 +87,7 @@ def interpolation_env(args: argparse.Namespace) -> dict[str, str]:
     env.update({"IMP_ROBOT": args.robot, "IMP_NS": args.ns, "IMP_NAME": args.name, "IMP_ENDPOINT": endpoint,
                 "IMP_LISTEN": endpoint, "IMP_CONFIG_DIR": str(Path(args.config_dir).resolve()),
                 "IMP_RECORDINGS": str(Path(args.recordings).resolve())})
+    env["IMP_LAYOUT"] = args.layout
     if args.mode:
         env["IMP_MODE"] = args.mode
     if args.address:
@@ -112,8 +136,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     from services.impctl.supervisor import Supervisor, UpOptions
 
     env = interpolation_env(args)
+    profiles = {args.robot, *args.profile, *(["split"] if args.layout == "split" else [])}
     try:
-        deployment = load_compose(args.file, env, {args.robot, *args.profile})
+        deployment = without(load_compose(args.file, env, profiles), args.without)
     except ComposeError as exc:
         raise CliError(" ".join(str(exc).split())) from None
     robot_config = _robot_config(args)
@@ -130,18 +155,42 @@ def cmd_up(args: argparse.Namespace) -> int:
     mode = args.mode or robot_config.gateway.mode
     options = UpOptions(prefix=f"{args.ns}/{args.name}", endpoint=env["IMP_ENDPOINT"], state_dir=state_dir,
                         duration_s=args.duration, start_timeout_s=args.start_timeout, json=args.json,
-                        echo=not args.no_echo, description=f"{args.robot}, {mode}")
+                        echo=not args.no_echo, description=f"{args.robot}, {mode}, {args.layout}")
     try:
         return Supervisor(deployment, options).run()
     except LaunchError as exc:
         raise CliError(str(exc)) from None
 
 
+def cmd_sim(args: argparse.Namespace) -> int:
+    args.without = [*args.without, "recorder"]
+    return cmd_up(args)
+
+
+def without(deployment, names: list[str]):
+    """The deployment less the services ``names`` (each must be one of it); what depended on them starts
+    without waiting for them."""
+    from services.impctl.compose import ComposeError
+
+    unknown = [n for n in names if n not in deployment.services]
+    if unknown:
+        raise ComposeError(f"{deployment.path}: --without {unknown[0]}: no such service (services: "
+                           f"{', '.join(deployment.services)})")
+    for name in names:
+        deployment.services.pop(name)
+        deployment.order.remove(name)
+    for spec in deployment.services.values():
+        spec.depends_on = {d: c for d, c in spec.depends_on.items() if d not in names}
+    return deployment
+
+
 def _detach(args: argparse.Namespace, state_dir: Path) -> int:
     argv = [sys.executable, "-m", "services.impctl", "up", "-f", args.file, "--robot", args.robot, "--ns", args.ns,
             "--name", args.name, "--port", str(args.port), "--config-dir", args.config_dir, "--recordings",
             args.recordings, "--state-dir", str(state_dir), "--start-timeout", str(args.start_timeout), "--no-echo"]
-    argv += ["--fri-port", str(args.fri_port)]
+    argv += ["--fri-port", str(args.fri_port), "--layout", args.layout]
+    for name in args.without:
+        argv += ["--without", name]
     for flag, value in (("--mode", args.mode), ("--address", args.address), ("--duration", args.duration)):
         if value is not None:
             argv += [flag, str(value)]

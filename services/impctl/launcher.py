@@ -1,33 +1,21 @@
-"""``impctl sim``: the router, the sim gateway, the controller and the trajectory generator as local processes.
+"""What ``impctl up`` launches with: child processes whose output threads read, the launcher's console
+(one-line messages, JSON lines, a status line), and the errors of a start-up.
 
-Start order: router (ready when its TCP port accepts), then gateway, controller and trajectory (ready
-when their liveliness tokens are seen); in lockstep the trajectory generator is a clock participant.
-While running: one status line a second. On Ctrl-C, SIGTERM or after ``duration_s``: children are
-stopped in reverse order, each with SIGINT, then SIGTERM, then SIGKILL after a grace period. Children
-run in their own session (a terminal's Ctrl-C reaches only the launcher, which orders the shutdown)
+Children run in their own session (a terminal's Ctrl-C reaches only the launcher, which orders the shutdown)
 and, on Linux, get SIGTERM if the launcher dies.
-
-``run_sim(SimOptions(...))`` is the whole command as a function, for tests and scripts.
 """
 
 from __future__ import annotations
 
 import collections
 import json
-import os
 import signal
 import socket
 import subprocess
 import sys
 import threading
-import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
-
-from common.bus import BusError
-from common.config import ConfigError, load_config
-from common.keys import Keys
 
 ROOT = Path(__file__).resolve().parents[2]
 """The directory that holds ``common/`` and ``services/``: put on the children's PYTHONPATH."""
@@ -41,28 +29,6 @@ class LaunchError(Exception):
         self.detail = detail or []
 
 
-@dataclass
-class SimOptions:
-    config: str | None = None
-    """Session config (TOML) for gateway and controller; defaults apply without one."""
-    mode: str | None = None
-    """``lockstep`` or ``realtime``; ``None``: the config's."""
-    port: int = 7447
-    duration_s: float | None = None
-    ns: str | None = None
-    robot: str | None = None
-    start_timeout_s: float = 30.0
-    grace_s: float = 3.0
-    """How long each child gets after SIGINT (and again after SIGTERM) before the next signal."""
-    json: bool = False
-    status_period_s: float = 1.0
-    python: str = sys.executable
-
-    @property
-    def endpoint(self) -> str:
-        return f"tcp/127.0.0.1:{self.port}"
-
-
 def port_in_use(port: int, host: str = "127.0.0.1") -> bool:
     """True when a TCP listener could not bind ``host:port`` now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
@@ -73,14 +39,6 @@ def port_in_use(port: int, host: str = "127.0.0.1") -> bool:
         except OSError:
             return True
     return False
-
-
-def _accepts(port: int, host: str = "127.0.0.1") -> bool:
-    try:
-        with socket.create_connection((host, port), timeout=0.2):
-            return True
-    except OSError:
-        return False
 
 
 def _die_with_parent():
@@ -223,192 +181,3 @@ class Console:
             print(f"{self.name}: {exc}", file=self.err, flush=True)
             for line in exc.detail:
                 print(f"    {line}", file=self.err, flush=True)
-
-
-class Launcher(Console):
-    name = "impctl sim"
-
-    def __init__(self, options: SimOptions, out: TextIO | None = None, err: TextIO | None = None) -> None:
-        super().__init__(out, err, options.json)
-        self.o = options
-        self.children: list[Child] = []
-        self.stop_event = threading.Event()
-        self.bus = None
-
-    # -- lifecycle ----------------------------------------------------------------------------------
-
-    def _env(self) -> dict[str, str]:
-        env = dict(os.environ)
-        env["PYTHONUNBUFFERED"] = "1"
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH", "")) if p)
-        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-            env.setdefault(var, "1")
-        return env
-
-    def _service_args(self, participants: list[str] | None = None) -> list[str]:
-        args = ["--endpoint", self.o.endpoint]
-        if participants is not None:
-            args += ["--lockstep-participants", ",".join(participants)]
-        if self.o.config:
-            args += ["--config", str(Path(self.o.config).resolve())]
-        if self.o.mode:
-            args += ["--mode", self.o.mode]
-        if self.o.ns:
-            args += ["--ns", self.o.ns]
-        if self.o.robot:
-            args += ["--robot", self.o.robot]
-        return args
-
-    def _spawn(self, name: str, argv: list[str]) -> Child:
-        child = Child(name, [self.o.python, "-m", *argv], self._env(), _die_with_parent())
-        self.children.append(child)
-        return child
-
-    def _fail_if_exited(self, child: Child, during: str) -> None:
-        if child.proc.poll() is not None:
-            child.drain()
-            code = child.proc.returncode
-            how = f"was killed by {signal.Signals(-code).name}" if code < 0 else f"exited with code {code}"
-            raise LaunchError(f"{child.name} {how} {during}", child.last_lines())
-
-    def _wait_router(self, router: Child) -> None:
-        deadline = time.monotonic() + min(self.o.start_timeout_s, 15.0)
-        while not _accepts(self.o.port):
-            if router.proc.poll() is not None:
-                # No reader threads yet: the router's output is small, read it directly.
-                out, err = router.proc.communicate(timeout=2.0)
-                lines = [ln for ln in (err or out or "").splitlines() if ln.strip()][-8:]
-                raise LaunchError(f"router exited with code {router.proc.returncode} during start-up "
-                                  f"(is port {self.o.port} in use?)", lines)
-            if self.stop_event.is_set():
-                raise KeyboardInterrupt
-            if time.monotonic() > deadline:
-                raise LaunchError(f"router did not listen on {self.o.endpoint} within {min(self.o.start_timeout_s, 15.0):g} s")
-            time.sleep(0.05)
-
-    def _wait_alive(self, keys: Keys, services: list[Child]) -> None:
-        deadline = time.monotonic() + self.o.start_timeout_s
-        waiting = {c.name for c in services}
-        while waiting:
-            for child in services:
-                self._fail_if_exited(child, "during start-up")
-            if self.stop_event.is_set():
-                raise KeyboardInterrupt
-            alive = {k.rsplit("/", 1)[-1] for k in self.bus.alive(keys.alive_all, timeout_s=0.5)}
-            waiting -= alive
-            if waiting and time.monotonic() > deadline:
-                child = next(c for c in services if c.name in waiting)
-                raise LaunchError(f"{child.name} did not come up within {self.o.start_timeout_s:g} s "
-                                  f"(no liveliness token on {keys.alive(child.name)})", child.last_lines())
-            if waiting:
-                self.stop_event.wait(0.2)
-
-    def start(self, keys: Keys) -> None:
-        from common.bus import ZenohBus
-        from common.config import BusConfig
-
-        router = self._spawn("router", ["services.router", "--listen", self.o.endpoint])
-        self._wait_router(router)
-        configured = load_config(self.o.config).gateway.lockstep_participants
-        service_args = self._service_args(sorted({*configured, "trajectory"}))
-        gateway = self._spawn("gateway", ["services.gateway", *service_args])
-        controller = self._spawn("controller", ["services.controller", *service_args])
-        trajectory = self._spawn("trajectory", ["services.trajectory", *service_args])
-        # Reader threads only after the last fork: preexec_fn runs in the child before exec.
-        for child in self.children:
-            child.start_readers(self.echo)
-        self.bus = ZenohBus(BusConfig(endpoint=self.o.endpoint), mode="client")
-        self._wait_alive(keys, [gateway, controller, trajectory])
-
-    def shutdown(self) -> dict[str, Any]:
-        """Close the launcher's session, then stop the children in reverse order."""
-        if self.bus is not None:
-            try:
-                self.bus.close()
-            except Exception:  # closing must not keep the children running
-                pass
-            self.bus = None
-        results = {}
-        for child in reversed(self.children):
-            code, how = child.stop(self.o.grace_s)
-            child.drain(0.5)
-            child.close_pipes()
-            results[child.name] = {"pid": child.pid, "exit_code": code, "stopped_by": how}
-        return results
-
-    def run(self, install_signals: bool = True) -> int:
-        o = self.o
-        previous = {}
-        if install_signals and threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-                previous[sig] = signal.signal(sig, lambda *_: self.stop_event.set())
-        code = 0
-        try:
-            try:
-                config = load_config(o.config)
-                keys = Keys(o.ns or config.ns, o.robot or config.robot)
-                mode = o.mode or config.gateway.mode
-            except (ConfigError, ValueError) as exc:
-                raise LaunchError(" ".join(str(exc).split())) from None
-            if port_in_use(o.port):
-                raise LaunchError(f"port {o.port} on 127.0.0.1 is already in use (another `impctl sim` or zenoh router?): "
-                                  f"stop it, or choose another port with --port")
-            self.start(keys)
-            pids = {c.name: c.pid for c in self.children}
-            self.emit("started", endpoint=o.endpoint, prefix=keys.prefix, mode=mode, pids=pids)
-            self.say(f"impctl sim: up at {o.endpoint} as {keys.prefix} ({mode}); pids: "
-                     + ", ".join(f"{n} {p}" for n, p in pids.items()) + "; Ctrl-C to stop")
-            self._monitor(keys)
-        except LaunchError as exc:
-            self.fail(exc)
-            code = 1
-        except (BusError, OSError) as exc:
-            with self._print_lock:
-                self._clear_line()
-                print(f"impctl sim: {' '.join(str(exc).split())}", file=self.err, flush=True)
-            code = 1
-        except KeyboardInterrupt:
-            pass  # stopping during start-up is a normal stop
-        finally:
-            with self._print_lock:
-                self._clear_line()
-            if self.children:
-                self.say("impctl sim: stopping " + ", ".join(c.name for c in reversed(self.children)))
-            results = self.shutdown()
-            self.emit("stopped", children=results, exit_code=code)
-            forced = [n for n, r in results.items() if r["stopped_by"] in ("SIGTERM", "SIGKILL")]
-            if self.children:
-                self.say("impctl sim: stopped" + (f" ({', '.join(forced)} needed SIGTERM/SIGKILL)" if forced else ""))
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-        return code
-
-    def _monitor(self, keys: Keys) -> None:
-        from services.impctl.client import Sampler, summarize_state
-        from services.impctl.render import sim_line
-
-        sampler = Sampler()
-        self.bus.subscribe(keys.state, sampler)
-        started = time.monotonic()
-        while not self.stop_event.is_set():
-            if self.o.duration_s is not None and time.monotonic() - started >= self.o.duration_s:
-                break
-            wait = self.o.status_period_s
-            if self.o.duration_s is not None:
-                wait = min(wait, max(0.0, started + self.o.duration_s - time.monotonic()))
-            if self.stop_event.wait(wait):
-                break
-            for child in self.children:
-                self._fail_if_exited(child, "unexpectedly")
-            state = summarize_state(*sampler.snapshot())
-            sampler.reset()
-            if self.o.json:
-                self.emit("status", state=state)
-            else:
-                self.status_line(sim_line(state))
-
-
-def run_sim(options: SimOptions, out: TextIO | None = None, err: TextIO | None = None, *,
-            install_signals: bool = True) -> int:
-    """Run the launcher until stopped; returns the exit code (0 after a requested stop)."""
-    return Launcher(options, out, err).run(install_signals=install_signals)
