@@ -328,7 +328,7 @@ def test_sim_end_to_end(tmp_path):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     env = _env(IMP_ENDPOINT=endpoint)
-    launcher = subprocess.Popen([sys.executable, "-m", "services.impctl", "sim", "--port", str(port), "--duration", "25",
+    launcher = subprocess.Popen([sys.executable, "-m", "services.impctl", "sim", "--port", str(port), "--duration", "90",
                                  "--mode", "lockstep", "--state-dir", str(tmp_path / "state")], stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
     pids: list[int] = []
@@ -441,7 +441,7 @@ services:
     healthcheck:
       test: ["CMD", "python", "-m", "services.health", "--endpoint", "${IMP_ENDPOINT}", "--alive", "lab/iiwa/@alive/controller"]
 """)
-    result = impctl("sim", "-f", str(compose), "--port", str(free_port()), "--start-timeout", "4", "--json",
+    result = impctl("up", "-f", str(compose), "--port", str(free_port()), "--start-timeout", "4", "--json",
                     "--state-dir", str(tmp_path / "state"), timeout=60)
     assert result.returncode == 1
     assert "impctl up: controller did not come up within 4 s" in result.stderr
