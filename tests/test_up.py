@@ -28,6 +28,8 @@ from tests.procs import free_port
 ROOT = Path(__file__).resolve().parents[1]
 KEYS = Keys()
 STACK = ("router", "recorder", "gateway", "controller", "trajectory", "ft_estimator")
+COMPOSED = ("router", "recorder", "gateway")
+"""The processes of the composed layout (the default): the gateway service runs controller, trajectory and FT."""
 
 
 def _env() -> dict[str, str]:
@@ -112,16 +114,19 @@ def _end_up(up: subprocess.Popen, lines: JsonLines, bus, pids: list[int]) -> Non
 
 
 @pytest.mark.slow
-def test_up_as_in_the_readme_zenoh_cli_goal_restart_and_ctrl_c(tmp_path):
+@pytest.mark.parametrize("layout", ["composed", "split"])
+def test_up_as_in_the_readme_zenoh_cli_goal_restart_and_ctrl_c(tmp_path, layout):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     recordings = tmp_path / "recordings"
-    up, lines = _start_up(tmp_path, "--port", str(port), "--recordings", str(recordings))
+    up, lines = _start_up(tmp_path, "--port", str(port), "--recordings", str(recordings),
+                          *(["--layout", layout] if layout == "split" else []))
+    processes = STACK if layout == "split" else COMPOSED
     pids: list[int] = []
     bus = None
     try:
         ready = lines.wait_for("ready", timeout=120)
-        assert list(ready["pids"]) == list(STACK)
+        assert list(ready["pids"]) == list(processes)
         pids = list(ready["pids"].values())
         bus = ZenohBus(BusConfig(endpoint=endpoint), mode="client")
         commands: dict[int, list[float]] = {}
@@ -154,15 +159,26 @@ def test_up_as_in_the_readme_zenoh_cli_goal_restart_and_ctrl_c(tmp_path):
         assert goal.returncode == 0, goal.stderr
         assert json.loads(goal.stdout)["state"] == "done"
 
-        # Kill the controller: restart: on-failure brings it back, and it starts bumpless.
-        before = max(commands)
-        os.kill(ready["pids"]["controller"], signal.SIGKILL)
-        restart = lines.wait_for("service_restart", timeout=30, service="controller")
-        pids.append(restart["pid"])
-        deadline = time.monotonic() + 40
-        while time.monotonic() < deadline and max(commands) < before + 2000:
-            time.sleep(0.2)
-        assert max(commands) >= before + 2000, "the controller did not resume"
+        if layout == "split":
+            # Kill the controller: restart: on-failure brings it back, and it starts bumpless.
+            before = max(commands)
+            os.kill(ready["pids"]["controller"], signal.SIGKILL)
+            restart = lines.wait_for("service_restart", timeout=30, service="controller")
+            pids.append(restart["pid"])
+            deadline = time.monotonic() + 40
+            while time.monotonic() < deadline and max(commands) < before + 2000:
+                time.sleep(0.2)
+            assert max(commands) >= before + 2000, "the controller did not resume"
+        else:
+            # Kill the robot process: restart: on-failure brings the whole robot back, its clock from step 0.
+            os.kill(ready["pids"]["gateway"], signal.SIGKILL)
+            restart = lines.wait_for("service_restart", timeout=30, service="gateway")
+            pids.append(restart["pid"])
+            commands.clear()
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and len(commands) < 2000:
+                time.sleep(0.2)
+            assert len(commands) >= 2000 and min(commands) < 1000, "the robot process did not come back"
         seqs = sorted(commands)
         taus = np.array([commands[s] for s in seqs])
         steps = np.abs(np.diff(taus, axis=0)).max(axis=1)
@@ -173,7 +189,7 @@ def test_up_as_in_the_readme_zenoh_cli_goal_restart_and_ctrl_c(tmp_path):
         up.send_signal(signal.SIGINT)
         assert up.wait(timeout=60) == 0, up.stderr.read()[-2000:]
         stopped = lines.wait_for("stopped", timeout=5)
-        assert stopped["exit_code"] == 0 and set(stopped["services"]) == set(STACK)
+        assert stopped["exit_code"] == 0 and set(stopped["services"]) == set(processes)
         assert all(s["stopped_by"] == "SIGINT" for s in stopped["services"].values()), stopped
         time.sleep(0.5)
         assert not [pid for pid in pids if _alive(pid)]
@@ -271,8 +287,7 @@ def test_up_through_the_fri_path_against_fri_mock(tmp_path):
     bus = None
     try:
         ready = lines.wait_for("ready", timeout=120)
-        assert list(ready["pids"]) == ["router", "recorder", "fri_mock", "gateway", "controller", "trajectory",
-                                       "ft_estimator"]
+        assert list(ready["pids"]) == ["router", "recorder", "fri_mock", "gateway"]  # the composed layout
         pids = list(ready["pids"].values())
         bus = ZenohBus(BusConfig(endpoint=endpoint), mode="client")
         states: list[RobotState] = []

@@ -1,0 +1,216 @@
+"""The two layouts of the same cores: one process per service (split) and one robot process (composed, the
+gateway service running the controller, trajectory generator and FT estimator on the in-process bus, every key
+still on zenoh). Byte-identical commands for one scripted lockstep session; the bridge's own rules; and FRI
+through fri-mock at 1 ms with the controller inside the gateway's reply path."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import pytest
+
+from common.bus import LocalBus, ZenohBus
+from common.bus.bridged import BridgedBus
+from common.codec import decode
+from common.config import BusConfig
+from common.keys import Keys
+from common.messages import JointTorqueCommand, RobotState
+from tests.procs import Stack
+
+KEYS = Keys()
+SCRIPT = """
+[[step]]
+at_seq = 100
+key = "trajectory/goal"
+payload = { goal_id = "g1", frame = "relative_base", pose = { position_m = [0.0, 0.03, -0.02], quat_wxyz = [1, 0, 0, 0] } }
+[[step]]
+at_seq = 300
+key = "controller/config"
+payload = { stiffness_translational_n_m = [800.0, 300.0, 800.0] }
+[[step]]
+at_seq = 700
+key = "sim/perturb"
+payload = { wrench = [0.0, 6.0, -3.0, 0.0, 0.0, 0.3], duration_s = 0.2 }
+[[step]]
+at_seq = 1100
+key = "controller/wrench"
+payload = { wrench = [0.0, 0.0, 4.0, 0.0, 0.0, 0.0], frame = "tool" }
+"""
+STEPS = 1500
+
+
+def _session_commands(tmp_path, layout: str) -> dict[int, bytes]:
+    """The commands of the scripted lockstep session (trajectory and script as clock participants) with the
+    robot's services laid out as ``layout``; the first of each seq (a re-sent state gets the same again)."""
+    (tmp_path / layout).mkdir()
+    script = tmp_path / layout / "script.toml"
+    script.write_text(SCRIPT)
+    stack = Stack(tmp_path / layout, {"gateway": {"lockstep_participants": ["scenario", "trajectory"]}})
+    bus = None
+    got: dict[int, bytes] = {}
+    try:
+        stack.start("router")
+        bus = ZenohBus(BusConfig(endpoint=stack.endpoint), mode="client")
+        bus.subscribe(KEYS.command, lambda k, p: got.setdefault(json.loads(p)["seq"], p))
+        stack.start("scenario", "--script", str(script))
+        waiting = 1
+        if layout == "split":
+            for service in ("controller", "trajectory", "ft_estimator"):
+                stack.start(service)
+            waiting = 4
+        deadline = time.monotonic() + 60
+        while len(bus.alive(KEYS.alive_all)) < waiting and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(0.5)  # let the subscribers' declarations reach every peer before the clock starts
+        stack.start("gateway", *(["--layout", "composed"] if layout == "composed" else []))
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and max(got, default=-1) < STEPS:
+            time.sleep(0.1)
+        assert max(got, default=-1) >= STEPS, stack.log("gateway")[-2000:]
+    finally:
+        if bus is not None:
+            bus.close()
+        stack.stop()
+    return got
+
+
+@pytest.mark.slow
+def test_composed_and_split_layouts_give_byte_identical_commands(tmp_path):
+    composed = _session_commands(tmp_path, "composed")
+    split = _session_commands(tmp_path, "split")
+    assert [composed[s] for s in range(STEPS + 1)] == [split[s] for s in range(STEPS + 1)]
+    # The script and the goal really acted: the commands change over the session.
+    taus = [decode(composed[s], JointTorqueCommand).tau_nm for s in (50, 400, 800, 1400)]
+    assert len({tuple(t) for t in taus}) == 4
+
+
+class _Remote(LocalBus):
+    """Stands for the zenoh side of a bridge: keeps what is published, answers what the test sends."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.sent: list[tuple[str, bytes]] = []
+        self.remote_subscribers: list[tuple[str, object]] = []
+        self.remote_queryables: list[str] = []
+
+    def publisher(self, key: str, *, control: bool = False):
+        return lambda payload: self.sent.append((key, payload))
+
+    def subscribe(self, key_expr: str, callback, *, remote_only: bool = False) -> None:
+        assert remote_only
+        self.remote_subscribers.append((key_expr, callback))
+
+    def queryable(self, key: str, handler, *, remote_only: bool = False) -> None:
+        assert remote_only
+        self.remote_queryables.append(key)
+
+    def inject(self, key: str, payload: bytes) -> None:
+        for expr, callback in self.remote_subscribers:
+            if expr == key:
+                callback(key, payload)
+
+
+def test_the_bridge_mirrors_every_put_and_takes_remote_input_once():
+    remote = _Remote()
+    bus = BridgedBus(remote)
+    try:
+        seen: list[tuple[str, bytes]] = []
+        bus.subscribe("lab/iiwa/**", lambda k, p: seen.append((k, p)))
+        bus.subscribe("lab/iiwa/robot/state", lambda k, p: bus.put("lab/iiwa/robot/command", b"c" + p))
+        bus.queryable("lab/iiwa/controller/reference", lambda k, p: b'{"accepted":true}')
+        bus.publisher("lab/iiwa/robot/state", control=True)(b"1")
+        # Inside: the state, then the command it caused, in order; outside: the same puts, in the same order.
+        assert seen == [("lab/iiwa/robot/state", b"1"), ("lab/iiwa/robot/command", b"c1")]
+        assert remote.sent == seen
+        # A get answered inside the process carries its payload out as a put (a recorder sees the input).
+        assert bus.get("lab/iiwa/controller/reference", b"ref") == [("lab/iiwa/controller/reference",
+                                                                      b'{"accepted":true}', True)]
+        assert remote.sent[-1] == ("lab/iiwa/controller/reference", b"ref")
+        assert remote.remote_queryables == ["lab/iiwa/controller/reference"]
+        # A sample from outside reaches the subscription it came through, once, on the bridge's thread.
+        remote.inject("lab/iiwa/**", b"from outside")
+        deadline = time.monotonic() + 2
+        while ("lab/iiwa/**", b"from outside") not in seen and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert seen.count(("lab/iiwa/**", b"from outside")) == 1
+        assert not any(k == "lab/iiwa/robot/command" and p == b"cfrom outside" for k, p in seen)
+    finally:
+        bus.close()
+
+
+def test_the_bridge_delivers_inputs_from_outside_during_a_long_delivery_in_order():
+    remote = _Remote()
+    bus = BridgedBus(remote)
+    try:
+        order: list[bytes] = []
+        inside = threading.Event()
+
+        def slow(key, payload):
+            order.append(payload)
+            if payload == b"first":
+                inside.set()
+                time.sleep(0.2)  # meanwhile an input arrives from outside: it waits its turn, on this thread
+                bus.put("k", b"second")
+
+        bus.subscribe("k", slow)
+        worker = threading.Thread(target=bus.put, args=("k", b"first"))
+        worker.start()
+        inside.wait(2)
+        remote.inject("k", b"outside")
+        worker.join(5)
+        assert order == [b"first", b"outside", b"second"]
+    finally:
+        bus.close()
+
+
+@pytest.mark.slow
+def test_fri_composed_at_1_ms_replies_carry_the_torque_of_their_own_state(tmp_path):
+    from tests.test_fri_processes import ROBUST, Watch, free_udp_port
+
+    udp = free_udp_port()
+    # The emulator's quality thresholds are relaxed (ROBUST) as in the other FRI process tests: a stall of this shared
+    # machine may still end a session; it re-enters, and the gateway's re-entry hold is resumed as a person would.
+    stack = Stack(tmp_path, {"gateway": {"backend": "fri", "mode": "realtime"},
+                             "fri": {"bind_address": "127.0.0.1", "port": udp},
+                             "fri_mock": {"gateway_port": udp, "send_period_ms": 1, "auto_reenter": True, **ROBUST}})
+    bus = None
+    try:
+        stack.start("router")
+        stack.start("gateway", "--layout", "composed")
+        bus = ZenohBus(BusConfig(endpoint=stack.endpoint), mode="client")
+        watch = Watch(bus)
+        commands: dict[int, list[float]] = {}
+        bus.subscribe(KEYS.command, lambda k, p: commands.setdefault((c := decode(p, JointTorqueCommand)).seq, c.tau_nm))
+        deadline = time.monotonic() + 60
+        while len(bus.alive(KEYS.alive_all)) < 4 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert len(bus.alive(KEYS.alive_all)) == 4, stack.log("gateway")
+        stack.start("fri_mock")
+        deadline = time.monotonic() + 60
+        applied: list[RobotState] = []
+        while time.monotonic() < deadline and len(applied) < 2000:
+            time.sleep(0.5)
+            if watch.states and watch.state().fri.hold_reason == "reentry":
+                from services.impctl.cli import main as impctl
+
+                impctl(["--endpoint", stack.endpoint, "resume", "--reason", "test"])
+            applied = [s for s in watch.since(0) if s.fri.session_state == "COMMANDING_ACTIVE" and not s.holding
+                       and s.fri.torque_ramp == 1.0]
+        assert len(applied) >= 2000, stack.log("gateway")[-2000:]
+        assert applied[0].sample_time_s == pytest.approx(0.001)
+        time.sleep(0.5)  # the commands travel apart from the states
+        # Every applied reply carried the command computed from the very state it answered: no age, and exactly
+        # the torque the controller published for that step (within the limits, so nothing was clamped).
+        assert all(s.fri.command_age_s == 0.0 for s in applied)
+        assert all(s.fri.replied for s in applied)
+        answered = [s for s in applied if s.seq in commands]
+        assert len(answered) >= 0.99 * len(applied)
+        assert all(s.tau_commanded_nm == commands[s.seq] for s in answered)
+        assert any(max(abs(t) for t in s.tau_commanded_nm) > 0.01 for s in answered)  # a real torque, not zeros
+        assert applied[-1].cycles_fresh > 0 and stack.alive("gateway")
+    finally:
+        if bus is not None:
+            bus.close()
+        stack.stop()
