@@ -13,6 +13,10 @@
    Reference, timed in the same run: the round trip of a raw UDP echo between two Python processes, paced
    at the same period. Run twice: the gateway's UDP thread under the normal scheduler, and under SCHED_FIFO 50
    (``[fri] thread_priority``, as a robot PC would run it).
+3. The same in the composed layout (``--layout composed``: one robot process runs the gateway with the controller,
+   trajectory generator and FT estimator, the controller inside the reply path), against fri-mock with its strict
+   (default) quality rules: the share of replies that carry the command computed from the very state they answer
+   (``fri.command_age_s == 0``), whether commanding ever ended, and the reply latency.
 
 Child processes are started by this script on free loopback ports and stopped by PID in ``finally``.
 """
@@ -148,7 +152,7 @@ def bench_udp_echo(n: int, period_s: float) -> dict:
 # -- 3. the whole FRI path -------------------------------------------------------------------------------------
 
 
-def bench_stack(duration_s: float, period_ms: int, spin_us: float, priority: int = 0) -> dict:
+def bench_stack(duration_s: float, period_ms: int, spin_us: float, priority: int = 0, layout: str = "split") -> dict:
     from common.bus import ZenohBus
     from common.codec import decode
     from common.config import BusConfig
@@ -163,10 +167,11 @@ def bench_stack(duration_s: float, period_ms: int, spin_us: float, priority: int
         "bus": {"endpoint": endpoint},
         "gateway": {"backend": "fri", "mode": "realtime"},
         "fri": {"bind_address": "127.0.0.1", "port": udp, "spin_us": spin_us, "thread_priority": priority},
-        # Relaxed quality rules: a stall of this shared machine must not end the measurement.
+        # Split: relaxed quality rules, so that a stall of this shared machine does not end the measurement.
+        # Composed: the emulator's strict defaults, as the aim asks.
         "fri_mock": {"gateway_port": udp, "send_period_ms": period_ms, "publish_truth": False,
-                     "poor_consecutive_missing": 1000, "poor_missing_fraction": 0.9, "fair_missing_fraction": 0.8,
-                     "fair_late_fraction": 0.9},
+                     **({"poor_consecutive_missing": 1000, "poor_missing_fraction": 0.9, "fair_missing_fraction": 0.8,
+                         "fair_late_fraction": 0.9} if layout == "split" else {})},
     }
     tmp = Path(tempfile.mkdtemp(prefix="bench_fri_"))
     path = tmp / "session.toml"
@@ -183,11 +188,14 @@ def bench_stack(duration_s: float, period_ms: int, spin_us: float, priority: int
     try:
         start("-m", "services.router", "--listen", endpoint)
         time.sleep(1.0)
-        start("-m", "services.gateway", "--config", str(path))
-        start("-m", "services.controller", "--config", str(path))
+        if layout == "composed":
+            start("-m", "services.gateway", "--config", str(path), "--layout", "composed")
+        else:
+            start("-m", "services.gateway", "--config", str(path))
+            start("-m", "services.controller", "--config", str(path))
         bus = ZenohBus(BusConfig(endpoint=endpoint), mode="client")
         deadline = time.monotonic() + 60
-        while len(bus.alive(keys.alive_all)) < 2 and time.monotonic() < deadline:
+        while len(bus.alive(keys.alive_all)) < (4 if layout == "composed" else 2) and time.monotonic() < deadline:
             time.sleep(0.1)
         bus.subscribe(keys.state, lambda k, p: states.append(p))
         bus.subscribe(keys.fri_mock_status, lambda k, p: statuses.append(p))
@@ -210,6 +218,8 @@ def bench_stack(duration_s: float, period_ms: int, spin_us: float, priority: int
             stop_pid(proc)
     active = [s for s in window if s.fri.session_state == "COMMANDING_ACTIVE" and s.fri.replied]
     latency = stats([s.fri.reply_latency_us for s in active])
+    applying = [s for s in active if not s.holding]
+    own_state = sum(1 for s in applying if s.fri.command_age_s == 0.0)
     fresh = late = missed = 0
     if len(window) > 1:
         fresh = window[-1].cycles_fresh - window[0].cycles_fresh
@@ -227,6 +237,13 @@ def bench_stack(duration_s: float, period_ms: int, spin_us: float, priority: int
         "robot_time_per_wall_s": robot_s / wall_s if wall_s else 0.0,
         "spin_us": spin_us,
         "thread_priority": priority,
+        "layout": layout,
+        "replies_from_own_state": own_state / max(1, len(applying)),
+        "replies_applying": len(applying),
+        "commanding_ended": sum(1 for a, b in zip(window[:-1], window[1:], strict=True)
+                                if a.fri.session_state == "COMMANDING_ACTIVE"
+                                and b.fri.session_state != "COMMANDING_ACTIVE"),
+        "steps": len(window),
     }
 
 
@@ -238,9 +255,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--spin-us", type=float, default=0.0, help="[fri] spin_us of the gateway (default: 0)")
     parser.add_argument("--priority", type=int, default=None,
                         help="[fri] thread_priority of the gateway (default: one run with 0, one with 50)")
+    parser.add_argument("--layout", choices=["split", "composed", "both"], default="both",
+                        help="which layouts to run (default: both)")
+    parser.add_argument("--duration", type=float, help="seconds per run (default: 15, 4 with --quick; the aim: 60)")
     args = parser.parse_args(argv)
     n = 2000 if args.quick else 10000
-    duration = 4.0 if args.quick else 15.0
+    duration = args.duration or (4.0 if args.quick else 15.0)
     load = os.getloadavg()
     print(f"FRI gateway benchmark: {os.cpu_count()} cores, load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, "
           f"Python {sys.version.split()[0]}", flush=True)
@@ -255,13 +275,23 @@ def main(argv: list[str] | None = None) -> int:
     results["udp_echo_reference"] = echo
     priorities = [args.priority] if args.priority is not None else [0, 50]
     results["stack"] = {}
-    for priority in priorities:
-        stack = bench_stack(duration, args.period_ms, args.spin_us, priority)
-        results["stack"][f"priority_{priority}"] = stack
+    layouts = ["split", "composed"] if args.layout == "both" else [args.layout]
+    for layout, priority in ((la, p) for la in layouts for p in priorities):
+        stack = bench_stack(duration, args.period_ms, args.spin_us, priority, layout)
+        results["stack"][f"{layout}_priority_{priority}"] = stack
         lat = stack["reply_latency"]
         sched = f"SCHED_FIFO {priority}" if priority else "the normal scheduler"
-        print(f"\n2. the FRI path as processes (router, FRI gateway, controller, fri-mock), send period {args.period_ms} ms, "
-              f"{duration:g} s, gateway UDP thread under {sched}")
+        if layout == "split":
+            print(f"\n2. the FRI path as processes (router, FRI gateway, controller, fri-mock), send period "
+                  f"{args.period_ms} ms, {duration:g} s, gateway UDP thread under {sched}")
+        else:
+            aim = 100 if priority else 200
+            print(f"\n3. composed: one robot process (FRI gateway with the controller in its reply path, trajectory, "
+                  f"FT estimator), fri-mock with its strict quality rules, send period {args.period_ms} ms, "
+                  f"{duration:g} s, UDP thread under {sched}")
+            print(f"  replies computed from the state they answer: {stack['replies_from_own_state']:.2%} of "
+                  f"{stack['replies_applying']} applying (aim >= 99.9 %); commanding ended "
+                  f"{stack['commanding_ended']} time(s) (aim: never); reply latency aim: median <= {aim} us")
         print(f"  reply latency: datagram arrival (kernel) -> reply sent   median / p99 {fmt(lat)}")
         print(f"    = {lat['median_us'] / stack['period_us'] * 100:.1f} % / {lat['p99_us'] / stack['period_us'] * 100:.1f} % "
               f"of the {stack['period_us']:g} us send period (aim: median under 200 us)")
