@@ -143,3 +143,22 @@ services:
       <<: *health
       test: ["CMD", "python", "-m", "services.health", "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}",
              "--alive", "${IMP_NS:-lab}/${IMP_NAME:-iiwa}/@alive/ft_estimator"]
+
+  # The live view: every key, the arm's frames and geometry, the controller's config as parameters, on a
+  # Foxglove WebSocket (open ws://127.0.0.1:8765 in Foxglove; the layout is deploy/foxglove-layout.json).
+  # In a container it binds every interface and is published on the host's loopback only.
+  #   IMP_FOXGLOVE_HOST, IMP_FOXGLOVE_PORT   where it listens (default 0.0.0.0:8765; impctl up: 127.0.0.1)
+  foxglove:
+    <<: *service
+    command: ["python", "-m", "services.foxglove", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
+              "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
+              "--host", "${IMP_FOXGLOVE_HOST:-0.0.0.0}", "--port", "${IMP_FOXGLOVE_PORT:-8765}"]
+    ports:
+      - "127.0.0.1:${IMP_FOXGLOVE_PORT:-8765}:${IMP_FOXGLOVE_PORT:-8765}"
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      <<: *health
+      test: ["CMD", "python", "-m", "services.health", "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}",
+             "--alive", "${IMP_NS:-lab}/${IMP_NAME:-iiwa}/@alive/foxglove"]

@@ -15,7 +15,7 @@ from services.impctl.compose import ComposeError, interpolate, load_compose
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = ROOT / "deploy" / "compose.yaml"
-SERVICES = {"router", "gateway", "controller", "trajectory", "ft_estimator", "recorder"}
+SERVICES = {"router", "gateway", "controller", "trajectory", "ft_estimator", "recorder", "foxglove"}
 
 
 def test_compose_file_passes_the_compose_spec_validator():

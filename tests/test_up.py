@@ -91,8 +91,8 @@ def _readme_zenoh_session(port: int) -> list[str]:
 def _start_up(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, JsonLines]:
     """``impctl up`` in the foreground with JSON lines on stdout, its state in ``tmp_path``."""
     up = subprocess.Popen([sys.executable, "-m", "services.impctl", "up", *args, "--state-dir", str(tmp_path / "state"),
-                           "--json", "--no-echo"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-                          env=_env())
+                           "--json", "--no-echo", "--no-foxglove"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          cwd=ROOT, env=_env())
     return up, JsonLines(up)
 
 
@@ -193,7 +193,8 @@ def test_detached_up_status_logs_and_down(tmp_path):
     port = free_port()
     state_dir = tmp_path / "state"
     common = ["--state-dir", str(state_dir)]
-    result = _impctl("up", "--port", str(port), "--recordings", str(tmp_path / "rec"), "--detach", "--json", *common,
+    result = _impctl("up", "--port", str(port), "--recordings", str(tmp_path / "rec"), "--detach", "--json", "--no-foxglove",
+                     *common,
                      timeout=150)
     assert result.returncode == 0, result.stderr
     ready = json.loads(result.stdout)

@@ -16,6 +16,7 @@ from services.impctl.launcher import ROOT, LaunchError, port_in_use
 
 DEFAULT_COMPOSE = ROOT / "deploy" / "compose.yaml"
 ROBOTS = ("sim", "fri", "fri-mock")
+FOXGLOVE_SERVICE = "foxglove"
 
 
 def register(command) -> None:
@@ -34,6 +35,9 @@ def register(command) -> None:
     p.add_argument("--address", metavar="IP", help="the robot controller's address (--robot fri): accept FRI from it only")
     p.add_argument("--fri-port", type=int, default=30200, help="UDP port of the FRI gateway (default: %(default)s)")
     p.add_argument("--profile", action="append", default=[], help="also enable this compose profile (repeatable)")
+    p.add_argument("--foxglove-port", type=int, default=8765, metavar="P",
+                   help="port of the Foxglove live view's WebSocket on 127.0.0.1 (default: %(default)s)")
+    p.add_argument("--no-foxglove", action="store_true", help="do not start the Foxglove live view")
     p.add_argument("--config-dir", default=str(ROOT / "deploy" / "robots"), metavar="DIR",
                    help="where the robot configs are (default: %(default)s)")
     p.add_argument("--recordings", default=str(ROOT / "recordings"), metavar="DIR", help="where recordings land")
@@ -72,7 +76,21 @@ def interpolation_env(args: argparse.Namespace) -> dict[str, str]:
     # fri-mock and the gateway on this machine talk over loopback; a real robot reaches the gateway from outside.
     env["IMP_FRI_BIND"] = "0.0.0.0" if args.robot == "fri" else "127.0.0.1"
     env["IMP_FRI_GATEWAY"] = "127.0.0.1"
+    env["IMP_FOXGLOVE_HOST"] = "127.0.0.1"
+    env["IMP_FOXGLOVE_PORT"] = str(getattr(args, "foxglove_port", 8765))
     return env
+
+
+def without_service(deployment, name: str):
+    """The deployment less the service ``name`` (when it has it); refused while another service depends on it."""
+    if name not in deployment.services:
+        return deployment
+    dependants = sorted(n for n, spec in deployment.services.items() if name in spec.depends_on)
+    if dependants:
+        raise CliError(f"cannot leave {name} out: {', '.join(dependants)} depend(s) on it in {deployment.path}")
+    del deployment.services[name]
+    deployment.order = [n for n in deployment.order if n != name]
+    return deployment
 
 
 def _robot_config(args: argparse.Namespace):
@@ -116,6 +134,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         deployment = load_compose(args.file, env, {args.robot, *args.profile})
     except ComposeError as exc:
         raise CliError(" ".join(str(exc).split())) from None
+    if args.no_foxglove:
+        deployment = without_service(deployment, FOXGLOVE_SERVICE)
     robot_config = _robot_config(args)
     state_dir = _state_dir(args)
     other = _running(state_dir)
@@ -125,6 +145,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     if port_in_use(args.port):
         raise CliError(f"port {args.port} on 127.0.0.1 is already in use (another stack or zenoh router?): stop it, "
                        f"or choose another port with --port")
+    if FOXGLOVE_SERVICE in deployment.services and port_in_use(args.foxglove_port):
+        raise CliError(f"port {args.foxglove_port} on 127.0.0.1 is already in use (another Foxglove live view?): choose "
+                       f"another with --foxglove-port, or leave the view out with --no-foxglove")
     if args.detach:
         return _detach(args, state_dir)
     mode = args.mode or robot_config.gateway.mode
@@ -141,7 +164,9 @@ def _detach(args: argparse.Namespace, state_dir: Path) -> int:
     argv = [sys.executable, "-m", "services.impctl", "up", "-f", args.file, "--robot", args.robot, "--ns", args.ns,
             "--name", args.name, "--port", str(args.port), "--config-dir", args.config_dir, "--recordings",
             args.recordings, "--state-dir", str(state_dir), "--start-timeout", str(args.start_timeout), "--no-echo"]
-    argv += ["--fri-port", str(args.fri_port)]
+    argv += ["--fri-port", str(args.fri_port), "--foxglove-port", str(args.foxglove_port)]
+    if args.no_foxglove:
+        argv.append("--no-foxglove")
     for flag, value in (("--mode", args.mode), ("--address", args.address), ("--duration", args.duration)):
         if value is not None:
             argv += [flag, str(value)]

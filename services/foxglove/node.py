@@ -1,0 +1,270 @@
+"""The Foxglove view's thin node: zenoh on one side, the Foxglove SDK's WebSocket server on the other.
+
+Subscribes to every key of the robot (``<ns>/<robot>/**``) and logs each payload as it came (JSON already)
+on the channel named after its key, stamped with its arrival time. Robot states, controller statuses and
+wrench estimates also feed the ``ArmView`` core; a worker thread turns the newest state into the frame
+transforms, the wrench arrows and (when due, or when a viewer subscribes) the geometry, at ``rate_hz`` and
+only while a viewer subscribes to them. Zenoh's callbacks only log bytes and keep the newest payloads.
+
+Foxglove parameters ``controller/<field>`` read the controller's effective config (a get on
+``controller/config``) and set it through the same confirming get ``impctl`` uses: a rejection or a
+saturation warning comes back to the viewer as a status message and in the returned values. Foxglove
+services ``<ns>/<robot>/trajectory/goal`` and ``.../trajectory/cancel`` submit a goal or a cancel the same way.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from typing import Any
+
+import foxglove
+from foxglove import Channel, MessageSchema, Parameter, ParameterType, Schema, Service, ServiceSchema, StatusLevel
+from foxglove.websocket import Capability, ServerListener
+
+from common.bus import Bus
+from common.codec import InvalidMessage, decode, encode
+from common.config import StackConfig
+from common.events import EventSink
+from common.keys import Keys
+from common.messages import ControllerConfig, Message, RobotState, TrajectoryCancel, TrajectoryGoal
+from common.robot_model import SimOptions, load_mujoco
+from services.foxglove.core import DERIVED, GEOMETRY_TOPIC, ArmView, channel_specs, encode_json, schema_name
+from services.foxglove.parameters import InvalidParameter, config_parameters, partial_update
+from services.recorder.schemas import message_schema
+
+SOURCE = "foxglove"
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 8765
+DEFAULT_RATE_HZ = 50.0
+PARAMETER_POLL_S = 1.0
+"""While a viewer watches the parameters, the effective config is read this often (others may change it)."""
+APPLY_WAIT_S = 0.5
+"""After an accepted update, how long to wait for the controller to apply it (it does so at its next step)."""
+SERVICE_INPUTS: dict[str, type[Message]] = {"trajectory/goal": TrajectoryGoal, "trajectory/cancel": TrajectoryCancel}
+_REPLY_SCHEMA = json.dumps({"title": "lab.SubmitReply", "type": "object", "properties": {
+    "accepted": {"type": "boolean"}, "warnings": {"type": "array", "items": {"type": "string"}}}}).encode()
+log = logging.getLogger(SOURCE)
+
+
+class FoxgloveError(RuntimeError):
+    """The WebSocket server could not start (typically: the port is taken)."""
+
+
+def _json_schema(name: str, data: bytes) -> Schema:
+    return Schema(name=name, encoding="jsonschema", data=data)
+
+
+def _parameter(name: str, value: Any) -> Parameter:
+    """A Foxglove parameter; float values carry their type so that 800.0 does not come back as an integer."""
+    if isinstance(value, float):
+        return Parameter(name, value=value, type=ParameterType.Float64)
+    if isinstance(value, list) and all(isinstance(v, float) for v in value):
+        return Parameter(name, value=value, type=ParameterType.Float64Array)
+    return Parameter(name, value=value)
+
+
+class _Listener(ServerListener):
+    """The server's callbacks (on the SDK's threads), handed to the node."""
+
+    def __init__(self, node: FoxgloveNode) -> None:
+        self.node = node
+
+    def on_subscribe(self, client, channel) -> None:
+        if channel.topic == self.node.geometry_topic:
+            self.node.view.resend_geometry()
+
+    def on_get_parameters(self, client, param_names: list[str], request_id: str | None = None) -> list[Parameter]:
+        return self.node.get_parameters(param_names)
+
+    def on_set_parameters(self, client, parameters: list[Parameter], request_id: str | None = None) -> list[Parameter]:
+        return self.node.set_parameters({p.name: p.get_value() for p in parameters})
+
+    def on_parameters_subscribe(self, param_names: list[str]) -> None:
+        self.node.watched_parameters.update(param_names)
+
+    def on_parameters_unsubscribe(self, param_names: list[str]) -> None:
+        self.node.watched_parameters.difference_update(param_names)
+
+
+class FoxgloveNode:
+    def __init__(self, bus: Bus, config: StackConfig, *, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
+                 rate_hz: float = DEFAULT_RATE_HZ, timeout_s: float = 2.0) -> None:
+        if not rate_hz > 0:
+            raise ValueError(f"--rate must be a positive rate [Hz], got {rate_hz}")
+        self.bus = bus
+        self.keys = Keys(config.ns, config.robot)
+        self.prefix = self.keys.prefix
+        self.timeout_s = timeout_s
+        self.period_s = 1.0 / rate_hz
+        self.events = EventSink(bus, self.keys, SOURCE)
+        self.view = ArmView(load_mujoco(config.tool, SimOptions(scene=config.gateway.scene)))
+        self.geometry_topic = f"{self.prefix}/{GEOMETRY_TOPIC}"
+        self.watched_parameters: set[str] = set()
+        self.context = foxglove.Context()
+        self.channels: dict[str, Channel] = {
+            spec.topic: Channel(spec.topic, schema=_json_schema(spec.schema_name, spec.schema), message_encoding="json",
+                                context=self.context)
+            for spec in channel_specs(self.keys)}
+        self._derived = {topic: self.channels[f"{self.prefix}/{topic}"] for topic in DERIVED}
+        self._inputs: dict[str, bytes] = {}
+        self._state: tuple[int, bytes] | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        services = [self._service(relative, message_type) for relative, message_type in SERVICE_INPUTS.items()]
+        try:
+            self.server = foxglove.start_server(
+                name=f"impedance-stack {self.prefix}", host=host, port=port, context=self.context,
+                capabilities=[Capability.Parameters, Capability.Services], server_listener=_Listener(self),
+                supported_encodings=["json"], services=services)
+        except Exception as exc:  # the SDK raises a RuntimeError with the OS's reason
+            raise FoxgloveError(f"cannot serve Foxglove on {host}:{port}: {exc} (choose another --port)") from None
+        self.port = self.server.port
+        bus.subscribe(self.keys.all, self._on_sample)
+        bus.declare_token(self.keys.alive(SOURCE))
+
+    # -- zenoh's threads: log the bytes, keep the newest inputs of the view ----------------------------------
+
+    def _on_sample(self, key: str, payload: bytes) -> None:
+        now = time.time_ns()
+        channel = self.channels.get(key)
+        if channel is None:
+            return  # not a key of the robot's message table (a control key, a derived topic of a replay)
+        channel.log(payload, log_time=now)
+        relative = key[len(self.prefix) + 1:]
+        if relative == "robot/state":
+            self._state = (now, payload)
+        elif relative in ("controller/status", "ft/wrench"):
+            self._inputs[relative] = payload
+
+    # -- the worker: derived channels, parameter updates --------------------------------------------------
+
+    def _run(self) -> None:
+        last_state = None
+        next_poll = time.monotonic()
+        while not self._stop.wait(self.period_s):
+            try:
+                state = self._state
+                if state is not None and state is not last_state and any(c.has_sinks() for c in self._derived.values()):
+                    last_state = state
+                    self._publish_view(*state)
+                if self.watched_parameters and time.monotonic() >= next_poll:
+                    next_poll = time.monotonic() + PARAMETER_POLL_S
+                    self.server.publish_parameter_values(self.get_parameters([]))
+            except Exception as exc:  # noqa: BLE001 - the view must never take the process down
+                log.warning("foxglove view: %s: %s", type(exc).__name__, exc)
+
+    def _publish_view(self, arrival_ns: int, payload: bytes) -> None:
+        for relative, data in list(self._inputs.items()):
+            self.view.on_input(relative, data)
+        try:
+            state = decode(payload, RobotState)
+        except InvalidMessage:
+            return  # the gateway's own problem; the raw state channel shows it
+        for topic, _, message in self.view.on_state(state, arrival_ns):
+            self._derived[topic].log(encode_json(message), log_time=arrival_ns)
+
+    # -- parameters ---------------------------------------------------------------------------------
+
+    def effective_config(self) -> ControllerConfig | None:
+        """The controller's effective config, or None when no controller answered."""
+        for _, payload, ok in self.bus.get(self.keys.controller_config, timeout_s=self.timeout_s):
+            if ok:
+                try:
+                    return decode(payload, ControllerConfig)
+                except InvalidMessage:
+                    continue
+        return None
+
+    def get_parameters(self, names: list[str]) -> list[Parameter]:
+        config = self.effective_config()
+        if config is None:
+            self.server.publish_status(f"no controller answers on {self.keys.controller_config}", StatusLevel.Warning,
+                                       id="parameters")
+            return []
+        values = config_parameters(config)
+        return [_parameter(n, v) for n, v in values.items() if not names or n in names]
+
+    def set_parameters(self, values: dict[str, Any]) -> list[Parameter]:
+        """Submit the changed parameters as one partial update; returns the effective values afterwards."""
+        before = self.effective_config()
+        try:
+            update = partial_update(values)
+            accepted, detail = self.submit(self.keys.controller_config, update)
+        except InvalidParameter as exc:
+            accepted, detail = False, [f"{exc}; nothing was applied"]
+        if not accepted:
+            message = f"rejected: {detail[0]}"
+            self.server.publish_status(message, StatusLevel.Error, id="parameters")
+            self.events.emit("error", "rejected", message, key=self.keys.controller_config)
+            return self._values(before)
+        if detail:
+            self.server.publish_status("; ".join(detail), StatusLevel.Warning, id="parameters")
+        else:
+            self.server.remove_status(["parameters"])
+        after = self._applied(before)
+        parameters = self._values(after)
+        self.server.publish_parameter_values(parameters)
+        return parameters
+
+    def _applied(self, before: ControllerConfig | None) -> ControllerConfig | None:
+        """The effective config once the controller applied an accepted update (at its next step)."""
+        deadline = time.monotonic() + APPLY_WAIT_S
+        after = self.effective_config()
+        while after == before and time.monotonic() < deadline:
+            time.sleep(0.02)
+            after = self.effective_config()
+        return after
+
+    @staticmethod
+    def _values(config: ControllerConfig | None) -> list[Parameter]:
+        return [] if config is None else [_parameter(n, v) for n, v in config_parameters(config).items()]
+
+    # -- inputs by confirming get (parameters and services) -------------------------------------------
+
+    def submit(self, key: str, message: Message) -> tuple[bool, list[str]]:
+        """Submit an input with a get that carries it: ``(accepted, warnings)`` or ``(False, [reason])``."""
+        replies = self.bus.get(key, payload=encode(message), timeout_s=self.timeout_s)
+        if not replies:
+            return False, [f"nobody answered on {key} within {self.timeout_s:g} s (is the service running?)"]
+        for _, payload, ok in replies:
+            if not ok:
+                return False, [payload.decode("utf-8", errors="replace")]
+        try:
+            body = json.loads(replies[0][1])
+        except ValueError:
+            return False, [f"unexpected reply on {key}: {replies[0][1][:200]!r}"]
+        return bool(body.get("accepted", False)), [str(w) for w in body.get("warnings", [])]
+
+    def _service(self, relative: str, message_type: type[Message]) -> Service:
+        key = f"{self.prefix}/{relative}"
+
+        def handle(request) -> bytes:
+            try:
+                message = decode(request.payload, message_type)
+            except InvalidMessage as exc:
+                raise ValueError(f"{exc}; nothing was sent") from None
+            accepted, detail = self.submit(key, message)
+            if not accepted:
+                raise ValueError(f"rejected: {detail[0]}")
+            return json.dumps({"accepted": True, "warnings": detail}).encode()
+
+        name = schema_name(message_type)
+        request_schema = _json_schema(name, message_schema(message_type))
+        schema = ServiceSchema(name, request=MessageSchema(encoding="json", schema=request_schema),
+                               response=MessageSchema(encoding="json", schema=_json_schema("lab.SubmitReply", _REPLY_SCHEMA)))
+        return Service(key, schema=schema, handler=handle)
+
+    # -- lifecycle ----------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="foxglove-view", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+        self.server.stop()
