@@ -232,18 +232,20 @@ def test_split_by_size_and_by_duration_keeps_every_message_once_in_order(tmp_pat
 def test_foxglove_transforms_compose_to_the_recorded_tcp_pose(session):
     states = {}
     transforms = []
+    derived: dict[str, list[dict]] = {}
     for topic, _, log_time, _, _, data in _read(session):
         if topic == "lab/iiwa/robot/state":
             states[log_time] = json.loads(data)
         elif topic == "lab/iiwa/foxglove/transforms":
             transforms.append((log_time, json.loads(data)))
-        elif topic == "lab/iiwa/foxglove/arm":
-            scene = json.loads(data)
+        elif topic.startswith("lab/iiwa/foxglove/"):
+            derived.setdefault(topic, []).append(json.loads(data))
     assert len(transforms) == STEPS // 20 + 1  # 50 Hz of a 1 kHz session
     log_time, message = transforms[-1]
     state = states[log_time]
     by_child = {t["child_frame_id"]: t for t in message["transforms"]}
-    assert set(by_child) == {"link1", "link2", "link3", "link4", "link5", "link6", "link7", "tool", "tcp", "reference"}
+    assert set(by_child) == {"link1", "link2", "link3", "link4", "link5", "link6", "link7", "flange", "tool", "tcp",
+                             "reference"}
     frame, R, p = "tcp", np.eye(3), np.zeros(3)
     while frame in by_child:  # walk up to the base, composing child-in-parent transforms
         t = by_child[frame]
@@ -257,7 +259,12 @@ def test_foxglove_transforms_compose_to_the_recorded_tcp_pose(session):
     np.testing.assert_allclose(R, matrix_from_quat(state["pose_tool_base"]["quat_wxyz"]), atol=1e-9)
     stamp = message["transforms"][0]["timestamp"]
     assert stamp["sec"] * 10**9 + stamp["nsec"] == log_time
-    assert len(scene["entities"][0]["lines"][0]["points"]) == 10  # base, 7 links, tool, tcp
+    # The geometry (the live view's, from the same code) at the first state; the wrench arrows with every transform.
+    geometry = derived["lab/iiwa/foxglove/arm"]
+    assert len(geometry) >= 1
+    frames = {e["frame_id"] for e in geometry[0]["entities"]}
+    assert frames == {"base", "link1", "link2", "link3", "link4", "link5", "link6", "link7", "tool"}
+    assert len(derived["lab/iiwa/foxglove/wrench"]) == len(transforms)
 
 
 def test_node_control_start_split_stop_and_events(tmp_path):

@@ -74,6 +74,11 @@ FRAME_TRANSFORMS = {"$schema": DIALECT, "title": FRAME_TRANSFORMS_NAME, **_obj(
     {"transforms": {"type": "array", "items": FRAME_TRANSFORM}}, "Transforms between frames at one instant")}
 
 _SPHERE = _obj({"pose": _POSE, "size": _VECTOR3, "color": _COLOR})
+_CUBE = _obj({"pose": _POSE, "size": _VECTOR3, "color": _COLOR})
+_CYLINDER = _obj({"pose": _POSE, "size": _VECTOR3, "bottom_scale": _NUMBER, "top_scale": _NUMBER, "color": _COLOR})
+_ARROW = _obj({"pose": _POSE, "shaft_length": _NUMBER, "shaft_diameter": _NUMBER, "head_length": _NUMBER,
+               "head_diameter": _NUMBER, "color": _COLOR})
+_KEY_VALUE = _obj({"key": {"type": "string"}, "value": {"type": "string"}})
 _LINE = _obj({
     "type": {"type": "integer", "enum": [0, 1, 2], "description": "0 line strip, 1 line loop, 2 line list"},
     "pose": _POSE,
@@ -90,11 +95,11 @@ _ENTITY = _obj({
     "id": {"type": "string"},
     "lifetime": _DURATION,
     "frame_locked": {"type": "boolean"},
-    "metadata": _ANY_LIST,
-    "arrows": _ANY_LIST,
-    "cubes": _ANY_LIST,
+    "metadata": {"type": "array", "items": _KEY_VALUE},
+    "arrows": {"type": "array", "items": _ARROW},
+    "cubes": {"type": "array", "items": _CUBE},
     "spheres": {"type": "array", "items": _SPHERE},
-    "cylinders": _ANY_LIST,
+    "cylinders": {"type": "array", "items": _CYLINDER},
     "lines": {"type": "array", "items": _LINE},
     "triangles": _ANY_LIST,
     "texts": _ANY_LIST,

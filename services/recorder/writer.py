@@ -24,7 +24,7 @@ import msgspec
 from mcap.writer import CompressionType, Writer
 
 from common.config import StackConfig
-from services.recorder.foxglove import SCENE_TOPIC, TRANSFORMS_TOPIC, ArmScene
+from services.recorder.foxglove import ARM_INPUTS, SCENE_TOPIC, TRANSFORMS_TOPIC, WRENCH_TOPIC, ArmScene
 from services.recorder.keys import canonical_key, message_type, relative_key
 from services.recorder.metadata import SESSION_METADATA, SUMMARY_METADATA, session_metadata
 from services.recorder.naming import check_session_id, new_session_id, recording_path
@@ -183,6 +183,8 @@ class SessionRecorder:
         except OSError as exc:
             raise ValueError(f"cannot write a recording in {self.directory}: {exc.strerror or exc}") from None
         self.file.stats = SessionStats(self.params.stream_keys)
+        if self._arm is not None:
+            self._arm.new_file()
         self.paths.append(path)
         self._file_started_ns = self._last_flush_ns = now_ns
         return path
@@ -215,7 +217,8 @@ class SessionRecorder:
     def _arm_scene(self) -> ArmScene | None:
         if self._arm is None and self._arm_failed is None and self.params.transforms_rate_hz > 0:
             try:
-                self._arm = ArmScene(self.config.tool, self.config.gateway.control_rate_hz, self.params.transforms_rate_hz)
+                self._arm = ArmScene(self.config.tool, self.config.gateway.control_rate_hz, self.params.transforms_rate_hz,
+                                     self.config.gateway.scene)
             except Exception as exc:  # a model that does not build must not stop the recording; say why in the summary
                 self._arm_failed = f"off: {exc}"
         return self._arm
@@ -232,19 +235,17 @@ class SessionRecorder:
         missing = self.session_stats.add(stats_key, header) if via == "put" else 0
         file.stats.add(stats_key, header)
         file.add(file.channel(key, via, relative), log_time_ns, 0 if header is None else header.stamp_ns, payload)
-        if header is not None and canonical in ("robot/state", "controller/status") and via == "put":
+        if header is not None and canonical in ARM_INPUTS and via == "put":
             arm = self._arm_scene()
             if arm is not None and arm.wants(header.seq):
-                if canonical == "controller/status":
-                    arm.on_status(payload)
-                else:
-                    self._write_arm(arm, key, relative, payload, log_time_ns, header.stamp_ns)
+                self._write_arm(arm, key, relative, canonical, payload, log_time_ns, header.stamp_ns)
         if self.params.split_size_mb > 0 and file.bytes_written >= self.params.split_size_mb * 1e6:
             self.open(log_time_ns)
         return Handled(relative, missing)
 
-    def _write_arm(self, arm: ArmScene, key: str, relative: str, payload: bytes, log_time_ns: int, stamp_ns: int) -> None:
-        derived = arm.on_state(payload, log_time_ns)
+    def _write_arm(self, arm: ArmScene, key: str, relative: str, canonical: str, payload: bytes, log_time_ns: int,
+                   stamp_ns: int) -> None:
+        derived = arm.on_input(canonical, payload, log_time_ns)
         if not derived:
             return
         root = key[: len(key) - len(canonical_key(relative) or relative)].rstrip("/")
@@ -281,4 +282,4 @@ class SessionRecorder:
 
 
 # Re-exported for the topic names of the derived channels.
-DERIVED_TOPICS = (TRANSFORMS_TOPIC, SCENE_TOPIC)
+DERIVED_TOPICS = (TRANSFORMS_TOPIC, SCENE_TOPIC, WRENCH_TOPIC)
