@@ -15,15 +15,15 @@ import pytest
 from common.config import ToolConfig
 from common.geometry import matrix_from_quat
 from common.keys import Keys
-from common.messages import ControllerConfig, ControllerStatus, FtWrench, Pose, RobotState
+from common.messages import ControllerConfig, ControllerStatus, Event, FtWrench, Pose, RobotState
 from common.registry import KEY_TYPES
 from common.robot_model import BLOCK_SCENE_XML, ROBOT_XML, SCENE_XML, SimOptions, load_mujoco, load_pinocchio
-from services.foxglove.core import GEOMETRY_TOPIC, TRANSFORMS_TOPIC, WRENCH_TOPIC, ArmView, channel_specs
+from services.foxglove.core import GEOMETRY_TOPIC, TRANSFORMS_TOPIC, WRENCH_TOPIC, ArmView, channel_specs, log_entry
 from services.foxglove.frames import ARM_FRAMES, ArmFrames
 from services.foxglove.parameters import InvalidParameter, config_parameters, partial_update
 from services.foxglove.scene import ArrowStyle, SceneGeometry, wrench_arrows
 from services.recorder.foxglove import ArmScene
-from services.recorder.schemas import FRAME_TRANSFORMS, SCENE_UPDATE, message_schema
+from services.recorder.schemas import FRAME_TRANSFORMS, LOG, SCENE_UPDATE, message_schema
 
 # A turned TCP whose quaternion the MJCF text (what Pinocchio reads) holds exactly.
 TOOL = ToolConfig(tcp_offset_m=[0.01, -0.02, 0.15], tcp_quat_wxyz=[0.5, -0.5, 0.5, 0.5], mass_kg=0.5)
@@ -229,7 +229,24 @@ def test_every_key_is_a_channel_with_its_schema_under_a_readable_name():
         assert spec.schema == message_schema(message_type)
     assert specs["lab/left/foxglove/transforms"].schema_name == "foxglove.FrameTransforms"
     assert specs["lab/left/foxglove/arm"].schema_name == specs["lab/left/foxglove/wrench"].schema_name == "foxglove.SceneUpdate"
-    assert len(specs) == len(KEY_TYPES) + 3
+    assert specs["lab/left/foxglove/log"].schema_name == "foxglove.Log"
+    assert len(specs) == len(KEY_TYPES) + 4
+
+
+def test_events_become_log_lines_live_and_in_recordings():
+    event = Event(level="warning", code="saturated", key="lab/iiwa/controller/config", source="controller", seq=41,
+                  message="stiffness_translational_n_m[0] = 9000 N/m saturated to 5000 N/m")
+    scene = ArmScene(TOOL, control_rate_hz=1000.0, rate_hz=50.0)
+    assert scene.wants(41, "events") and not scene.wants(41, "robot/state")  # every event, however decimated
+    ((topic, schema, payload),) = scene.on_input("events", msgspec.json.encode(event), 3_000_000_001)
+    entry = json.loads(payload)
+    assert (topic, schema) == ("foxglove/log", "foxglove.Log")
+    jsonschema.Draft202012Validator(LOG).validate(entry)
+    assert entry == {"timestamp": {"sec": 3, "nsec": 1}, "level": 3, "name": "controller", "file": "", "line": 0,
+                     "message": "saturated: stiffness_translational_n_m[0] = 9000 N/m saturated to 5000 N/m "
+                                "[lab/iiwa/controller/config]"}
+    assert log_entry(msgspec.json.encode(event), 3_000_000_001) == entry  # the live view's, from the same function
+    assert scene.on_input("events", b'{"level": "loud"}', 1) == []
 
 
 def test_parameters_map_the_config_and_a_bad_one_names_what_is_wrong():

@@ -22,19 +22,21 @@ import numpy as np
 
 from common.codec import InvalidMessage, decode
 from common.keys import Keys
-from common.messages import ControllerStatus, FtWrench, RobotState
+from common.messages import ControllerStatus, Event, FtWrench, RobotState
 from common.registry import KEY_TYPES
 from common.robot_model import TCP_SITE
-from services.foxglove.frames import ArmFrames
+from services.foxglove.frames import ArmFrames, foxglove_time
 from services.foxglove.scene import ArrowStyle, SceneGeometry, wrench_arrows
-from services.recorder.schemas import FRAME_TRANSFORMS_NAME, SCENE_UPDATE_NAME, foxglove_schema, message_schema
+from services.recorder.schemas import FRAME_TRANSFORMS_NAME, LOG_NAME, SCENE_UPDATE_NAME, foxglove_schema, message_schema
 
 SCHEMA_PACKAGE = "lab"
 """Schema names are ``lab.<message type>``: readable, and the same whatever the robot's key namespace."""
 TRANSFORMS_TOPIC = "foxglove/transforms"
 GEOMETRY_TOPIC = "foxglove/arm"
 WRENCH_TOPIC = "foxglove/wrench"
-DERIVED = {TRANSFORMS_TOPIC: FRAME_TRANSFORMS_NAME, GEOMETRY_TOPIC: SCENE_UPDATE_NAME, WRENCH_TOPIC: SCENE_UPDATE_NAME}
+LOG_TOPIC = "foxglove/log"
+DERIVED = {TRANSFORMS_TOPIC: FRAME_TRANSFORMS_NAME, GEOMETRY_TOPIC: SCENE_UPDATE_NAME, WRENCH_TOPIC: SCENE_UPDATE_NAME,
+           LOG_TOPIC: LOG_NAME}
 """Derived topic (relative to ``<ns>/<robot>``) -> its Foxglove schema name."""
 GEOMETRY_PERIOD_NS = 1_000_000_000
 """The geometry is sent again this often, so a viewer that joins (or a file opened at any point) gets it."""
@@ -58,6 +60,20 @@ def channel_specs(keys: Keys) -> list[ChannelSpec]:
     specs = [ChannelSpec(f"{keys.prefix}/{key}", schema_name(t), message_schema(t)) for key, t in KEY_TYPES.items()]
     specs += [ChannelSpec(f"{keys.prefix}/{topic}", name, foxglove_schema(name)) for topic, name in DERIVED.items()]
     return specs
+
+
+_LOG_LEVELS = {"info": 2, "warning": 3, "error": 4}
+
+
+def log_entry(payload: bytes, stamp_ns: int) -> dict[str, Any] | None:
+    """An ``events`` message as a ``foxglove.Log`` (for Foxglove's Log panel), or None when it does not decode."""
+    try:
+        event = decode(payload, Event)
+    except InvalidMessage:
+        return None
+    where = f" [{event.key}]" if event.key else ""
+    return {"timestamp": foxglove_time(stamp_ns), "level": _LOG_LEVELS[event.level],
+            "message": f"{event.code}: {event.message}{where}", "name": event.source, "file": "", "line": 0}
 
 
 class ArmView:

@@ -31,7 +31,7 @@ from common.events import EventSink
 from common.keys import Keys
 from common.messages import ControllerConfig, Message, RobotState, TrajectoryCancel, TrajectoryGoal
 from common.robot_model import SimOptions, load_mujoco
-from services.foxglove.core import DERIVED, GEOMETRY_TOPIC, ArmView, channel_specs, encode_json, schema_name
+from services.foxglove.core import DERIVED, GEOMETRY_TOPIC, LOG_TOPIC, ArmView, channel_specs, encode_json, log_entry, schema_name
 from services.foxglove.parameters import InvalidParameter, config_parameters, partial_update
 from services.recorder.schemas import message_schema
 
@@ -109,6 +109,7 @@ class FoxgloveNode:
                                 context=self.context)
             for spec in channel_specs(self.keys)}
         self._derived = {topic: self.channels[f"{self.prefix}/{topic}"] for topic in DERIVED}
+        self._view_channels = [c for topic, c in self._derived.items() if topic != LOG_TOPIC]
         self._inputs: dict[str, bytes] = {}
         self._state: tuple[int, bytes] | None = None
         self._stop = threading.Event()
@@ -138,6 +139,10 @@ class FoxgloveNode:
             self._state = (now, payload)
         elif relative in ("controller/status", "ft/wrench"):
             self._inputs[relative] = payload
+        elif relative == "events":  # rare: decoded here, for the Log panel
+            entry = log_entry(payload, now)
+            if entry is not None:
+                self._derived[LOG_TOPIC].log(encode_json(entry), log_time=now)
 
     # -- the worker: derived channels, parameter updates --------------------------------------------------
 
@@ -147,7 +152,7 @@ class FoxgloveNode:
         while not self._stop.wait(self.period_s):
             try:
                 state = self._state
-                if state is not None and state is not last_state and any(c.has_sinks() for c in self._derived.values()):
+                if state is not None and state is not last_state and any(c.has_sinks() for c in self._view_channels):
                     last_state = state
                     self._publish_view(*state)
                 if self.watched_parameters and time.monotonic() >= next_poll:

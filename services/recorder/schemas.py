@@ -110,6 +110,18 @@ SCENE_UPDATE = {"$schema": DIALECT, "title": SCENE_UPDATE_NAME, **_obj(
     {"deletions": _ANY_LIST, "entities": {"type": "array", "items": _ENTITY}}, "Entities to add or replace in a 3D scene")}
 
 
+LOG_NAME = "foxglove.Log"
+LOG = {"$schema": DIALECT, "title": LOG_NAME, **_obj({
+    "timestamp": _TIME,
+    "level": {"type": "integer", "enum": [0, 1, 2, 3, 4, 5], "description": "0 unknown, 1 debug, 2 info, 3 warning, "
+              "4 error, 5 fatal"},
+    "message": {"type": "string"},
+    "name": {"type": "string", "description": "Process or node name"},
+    "file": {"type": "string"},
+    "line": {"type": "integer", "minimum": 0},
+}, "A log message")}
+
+
 def foxglove_schema(name: str) -> bytes:
     """The schema bytes of one of the Foxglove schemas the recorder writes."""
-    return json.dumps({FRAME_TRANSFORMS_NAME: FRAME_TRANSFORMS, SCENE_UPDATE_NAME: SCENE_UPDATE}[name]).encode()
+    return json.dumps({FRAME_TRANSFORMS_NAME: FRAME_TRANSFORMS, SCENE_UPDATE_NAME: SCENE_UPDATE, LOG_NAME: LOG}[name]).encode()

@@ -24,7 +24,7 @@ import msgspec
 from mcap.writer import CompressionType, Writer
 
 from common.config import StackConfig
-from services.recorder.foxglove import ARM_INPUTS, SCENE_TOPIC, TRANSFORMS_TOPIC, WRENCH_TOPIC, ArmScene
+from services.recorder.foxglove import ARM_INPUTS, LOG_TOPIC, SCENE_TOPIC, TRANSFORMS_TOPIC, WRENCH_TOPIC, ArmScene
 from services.recorder.keys import canonical_key, message_type, relative_key
 from services.recorder.metadata import SESSION_METADATA, SUMMARY_METADATA, session_metadata
 from services.recorder.naming import check_session_id, new_session_id, recording_path
@@ -237,7 +237,7 @@ class SessionRecorder:
         file.add(file.channel(key, via, relative), log_time_ns, 0 if header is None else header.stamp_ns, payload)
         if header is not None and canonical in ARM_INPUTS and via == "put":
             arm = self._arm_scene()
-            if arm is not None and arm.wants(header.seq):
+            if arm is not None and arm.wants(header.seq, canonical):
                 self._write_arm(arm, key, relative, canonical, payload, log_time_ns, header.stamp_ns)
         if self.params.split_size_mb > 0 and file.bytes_written >= self.params.split_size_mb * 1e6:
             self.open(log_time_ns)
@@ -282,4 +282,4 @@ class SessionRecorder:
 
 
 # Re-exported for the topic names of the derived channels.
-DERIVED_TOPICS = (TRANSFORMS_TOPIC, SCENE_TOPIC, WRENCH_TOPIC)
+DERIVED_TOPICS = (TRANSFORMS_TOPIC, SCENE_TOPIC, WRENCH_TOPIC, LOG_TOPIC)
