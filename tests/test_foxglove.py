@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import jsonschema
 import msgspec
@@ -26,6 +27,7 @@ from services.recorder.foxglove import ArmScene
 from services.recorder.schemas import FRAME_TRANSFORMS, LOG, SCENE_UPDATE, message_schema
 
 # A turned TCP whose quaternion the MJCF text (what Pinocchio reads) holds exactly.
+ROOT = Path(__file__).resolve().parents[1]
 TOOL = ToolConfig(tcp_offset_m=[0.01, -0.02, 0.15], tcp_quat_wxyz=[0.5, -0.5, 0.5, 0.5], mass_kg=0.5)
 Q = [[0.0, 0.7854, 0.0, -1.5708, 0.0, 0.0, 0.0], [0.4, -0.9, 1.2, 1.1, -2.0, 0.7, 2.5], [-2.5, 1.9, -0.3, -2.0, 2.8, -1.9, -3.0]]
 
@@ -273,3 +275,50 @@ def test_parameters_map_the_config_and_a_bad_one_names_what_is_wrong():
             partial_update(values)
         assert needle in str(err.value)
     assert json.loads(message_schema(ControllerConfig))["title"] == "ControllerConfig"
+
+
+def test_the_layout_file_is_the_builder_s_and_plots_fields_the_view_has():
+    from services.foxglove.layout import KEYS, PLOTS, layout_json
+    from services.foxglove.node import SERVICE_INPUTS
+
+    assert (ROOT / "deploy" / "foxglove-layout.json").read_text() == layout_json()
+    layout = json.loads(layout_json())
+    specs = {s.topic: s for s in channel_specs(KEYS)}
+    text = json.dumps(layout)
+    for topic in ("lab/iiwa/foxglove/arm", "lab/iiwa/foxglove/wrench", "lab/iiwa/foxglove/log"):
+        assert f'"{topic}"' in text and topic in specs
+    assert f'"{KEYS.prefix}/trajectory/goal"' in text and "trajectory/goal" in SERVICE_INPUTS
+    paths = [s.value for series in PLOTS.values() for s in series]
+    assert len(paths) == 15 and all(f'"{p}"' in text for p in paths)
+    for path in paths:  # <topic>.<field>[i]: the field is an array of the schema with at least i + 1 items
+        topic, field = path.rsplit(".", 1)
+        name, index = field[:-1].split("[")
+        schema = json.loads(specs[topic].schema)
+        prop = schema["properties"][name]
+        assert prop["type"] == "array" and prop["minItems"] > int(index), path
+    panels = [p["panelType"] for p in _panels(layout["content"])]
+    assert sorted(panels) == ["Log", "Parameters", "Plot", "Plot", "Plot", "ServiceCall", "ThreeDee"]
+
+
+def _panels(node: dict) -> list[dict]:
+    if node["type"] == "panel":
+        return [node]
+    children = node.get("items") or node.get("tabs") or []
+    return [p for child in children for p in _panels(child["content"])]
+
+
+def test_impctl_up_leaves_the_view_out_on_request():
+    from services.impctl.cmd_up import FOXGLOVE_SERVICE, without_service
+    from services.impctl.compose import load_compose
+    from services.impctl.errors import CliError
+
+    deployment = load_compose(ROOT / "deploy" / "compose.yaml", {"IMP_FOXGLOVE_PORT": "9999"})
+    view = deployment.services[FOXGLOVE_SERVICE]
+    assert view.command[view.command.index("--port") + 1] == "9999"
+    assert view.command[view.command.index("--host") + 1] == "0.0.0.0"  # in a container; impctl up sets 127.0.0.1
+    assert view.health.alive == "lab/iiwa/@alive/foxglove"
+    without = without_service(deployment, FOXGLOVE_SERVICE)
+    assert FOXGLOVE_SERVICE not in without.services and FOXGLOVE_SERVICE not in without.order
+    assert {"router", "gateway", "controller"} <= set(without.order)
+    with pytest.raises(CliError, match="cannot leave router out: .*depend"):
+        without_service(load_compose(ROOT / "deploy" / "compose.yaml", {}), "router")
