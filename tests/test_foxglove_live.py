@@ -150,12 +150,16 @@ def test_a_viewer_sees_every_channel_with_its_schema_and_robot_state_at_50_hz_or
     asyncio.run(run())
 
 
-def _effective(endpoint: str) -> ControllerConfig:
-    bus = ZenohBus(BusConfig(endpoint=endpoint), mode="client")
-    try:
-        replies = [p for _, p, ok in bus.get("lab/iiwa/controller/config", timeout_s=5.0) if ok]
-    finally:
-        bus.close()
+@pytest.fixture(scope="module")
+def bus(stack):
+    """A zenoh client of the stack's router, to read what the controller says directly."""
+    bus = ZenohBus(BusConfig(endpoint=stack["endpoint"]), mode="client")
+    yield bus
+    bus.close()
+
+
+def _effective(bus) -> ControllerConfig:
+    replies = [p for _, p, ok in bus.get("lab/iiwa/controller/config", timeout_s=5.0) if ok]
     assert replies, "the controller did not answer"
     return decode(replies[0], ControllerConfig)
 
@@ -164,7 +168,7 @@ def _parameter(op: dict, name: str):
     return next(p["value"] for p in op["parameters"] if p["name"] == name)
 
 
-def test_stiffness_set_through_the_parameters_is_the_controllers_and_a_bad_one_changes_nothing(stack):
+def test_stiffness_set_through_the_parameters_is_the_controllers_and_a_bad_one_changes_nothing(stack, bus):
     async def run():
         ws, viewer = await _connect(stack["url"])
         async with ws:
@@ -173,7 +177,7 @@ def test_stiffness_set_through_the_parameters_is_the_controllers_and_a_bad_one_c
                             parameters=[{"name": STIFFNESS, "value": [450.0, 550.0, 650.0], "type": "float64_array"}])
             reply = await viewer.pump(lambda op: op.get("id") == "good", 10)
             assert reply is not None and _parameter(reply, STIFFNESS) == [450.0, 550.0, 650.0]
-            assert _effective(stack["endpoint"]).stiffness_translational_n_m == [450.0, 550.0, 650.0]
+            assert _effective(bus).stiffness_translational_n_m == [450.0, 550.0, 650.0]
             await viewer.op(op="subscribe", subscriptions=[{"id": 9, "channelId": status_channel}])
             deadline = time.monotonic() + 20.0
             while time.monotonic() < deadline:  # the stiffness filter (0.1 s of robot time) settles
@@ -196,7 +200,7 @@ def test_stiffness_set_through_the_parameters_is_the_controllers_and_a_bad_one_c
             assert reply is not None and _parameter(reply, STIFFNESS) == [450.0, 550.0, 650.0]
             problems = [op for op in viewer.ops if op["op"] == "status"]
             assert "length >= 3" in problems[-1]["message"]
-        assert _effective(stack["endpoint"]).stiffness_translational_n_m == [450.0, 550.0, 650.0]
+        assert _effective(bus).stiffness_translational_n_m == [450.0, 550.0, 650.0]
 
     asyncio.run(run())
 

@@ -1,10 +1,12 @@
 """The Foxglove view's thin node: zenoh on one side, the Foxglove SDK's WebSocket server on the other.
 
 Subscribes to every key of the robot (``<ns>/<robot>/**``) and logs each payload as it came (JSON already)
-on the channel named after its key, stamped with its arrival time. Robot states, controller statuses and
+on the channel named after its key, stamped with its arrival time. On zenoh the samples wait in a ring
+buffer that zenoh fills without Python (``RING_CAPACITY``; when the view falls behind, the oldest are
+dropped): a viewer never holds a publisher of the control loop back. Robot states, controller statuses and
 wrench estimates also feed the ``ArmView`` core; a worker thread turns the newest state into the frame
 transforms, the wrench arrows and (when due, or when a viewer subscribes) the geometry, at ``rate_hz`` and
-only while a viewer subscribes to them. Zenoh's callbacks only log bytes and keep the newest payloads.
+only while a viewer subscribes to them.
 
 Foxglove parameters ``controller/<field>`` read the controller's effective config (a get on
 ``controller/config``) and set it through the same confirming get ``impctl`` uses: a rejection or a
@@ -43,6 +45,8 @@ PARAMETER_POLL_S = 1.0
 """While a viewer watches the parameters, the effective config is read this often (others may change it)."""
 APPLY_WAIT_S = 0.5
 """After an accepted update, how long to wait for the controller to apply it (it does so at its next step)."""
+RING_CAPACITY = 1 << 14
+"""Samples zenoh keeps for the view (a few seconds of the stack's traffic) before it drops the oldest."""
 SERVICE_INPUTS: dict[str, type[Message]] = {"trajectory/goal": TrajectoryGoal, "trajectory/cancel": TrajectoryCancel}
 _REPLY_SCHEMA = json.dumps({"title": "lab.SubmitReply", "type": "object", "properties": {
     "accepted": {"type": "boolean"}, "warnings": {"type": "array", "items": {"type": "string"}}}}).encode()
@@ -123,7 +127,15 @@ class FoxgloveNode:
         except Exception as exc:  # the SDK raises a RuntimeError with the OS's reason
             raise FoxgloveError(f"cannot serve Foxglove on {host}:{port}: {exc} (choose another --port)") from None
         self.port = self.server.port
-        bus.subscribe(self.keys.all, self._on_sample)
+        self._ring = None
+        self._pump_thread: threading.Thread | None = None
+        session = getattr(bus, "session", None)
+        if session is not None:
+            import zenoh
+
+            self._ring = session.declare_subscriber(self.keys.all, zenoh.handlers.RingChannel(RING_CAPACITY))
+        else:
+            bus.subscribe(self.keys.all, self._on_sample)
         bus.declare_token(self.keys.alive(SOURCE))
 
     # -- zenoh's threads: log the bytes, keep the newest inputs of the view ----------------------------------
@@ -143,6 +155,16 @@ class FoxgloveNode:
             entry = log_entry(payload, now)
             if entry is not None:
                 self._derived[LOG_TOPIC].log(encode_json(entry), log_time=now)
+
+    def _pump(self) -> None:
+        """Take samples out of zenoh's ring as they come (until it is undeclared)."""
+        handler = self._ring.handler
+        while True:
+            try:
+                sample = handler.recv()
+            except Exception:  # the subscriber was undeclared: the ring is closed
+                return
+            self._on_sample(str(sample.key_expr), sample.payload.to_bytes())
 
     # -- the worker: derived channels, parameter updates --------------------------------------------------
 
@@ -267,9 +289,18 @@ class FoxgloveNode:
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="foxglove-view", daemon=True)
         self._thread.start()
+        if self._ring is not None:
+            self._pump_thread = threading.Thread(target=self._pump, name="foxglove-pump", daemon=True)
+            self._pump_thread.start()
 
     def stop(self) -> None:
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(5.0)
+        if self._ring is not None:
+            try:
+                self._ring.undeclare()
+            except Exception:  # the session may be closing already
+                pass
+        for thread in (self._pump_thread, self._thread):
+            if thread is not None:
+                thread.join(5.0)
         self.server.stop()
