@@ -25,7 +25,7 @@ from common.keys import Keys
 from common.messages import ControllerStatus, Event, FtWrench, RobotState
 from common.registry import KEY_TYPES
 from common.robot_model import TCP_SITE
-from services.foxglove.frames import ArmFrames, foxglove_time
+from services.foxglove.frames import BASE_FRAME, ArmFrames, foxglove_time
 from services.foxglove.scene import ArrowStyle, SceneGeometry, wrench_arrows
 from services.recorder.schemas import FRAME_TRANSFORMS_NAME, LOG_NAME, SCENE_UPDATE_NAME, foxglove_schema, message_schema
 
@@ -121,9 +121,9 @@ class ArmView:
         """
         if not np.all(np.isfinite(state.q_rad)):
             return []
-        poses = self.frames.poses_base(state.q_rad)
-        transforms = self.frames.transforms_of(poses, stamp_ns, self.reference_base)
-        tcp_base = poses[TCP_SITE][0]  # the arrows start at the TCP
+        poses = self.frames.poses(state.q_rad)
+        transforms = poses.transforms(stamp_ns, self.reference_base)
+        tcp_base = poses.relative(BASE_FRAME, TCP_SITE)[1]  # the arrows start at the TCP
         out = [(TRANSFORMS_TOPIC, FRAME_TRANSFORMS_NAME, transforms),
                (WRENCH_TOPIC, SCENE_UPDATE_NAME, wrench_arrows(stamp_ns, tcp_base, self.wrench_commanded_base,
                                                                self.wrench_estimated_base, self.arrows))]

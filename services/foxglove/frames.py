@@ -57,10 +57,45 @@ def relative_pose(parent: Pose, child: Pose) -> Pose:
     return R_parent_t @ (child[0] - parent[0]), quat_multiply(quat_conjugate(parent[1]), child[1])
 
 
+def _quat_of(R: np.ndarray) -> np.ndarray:
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, R.reshape(9))
+    return q
+
+
 def frame_transform(stamp_ns: int, parent: str, child: str, pose: Pose) -> dict[str, Any]:
     """One ``foxglove.FrameTransform``: the child frame's pose in the parent frame."""
     return {"timestamp": foxglove_time(stamp_ns), "parent_frame_id": parent, "child_frame_id": child,
             "translation": vector3(pose[0]), "rotation": quaternion(pose[1])}
+
+
+class ArmPoses:
+    """Every arm frame's rotation and position in the world at one configuration (from MuJoCo's kinematics)."""
+
+    def __init__(self, world: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+        self.world = world
+        """``{frame: (R_world_frame (3x3), p_world_frame [m])}``."""
+
+    def relative(self, parent: str, child: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(R, p)`` of ``child`` in ``parent``: R_pc = R_p^T R_c, p_pc = R_p^T (p_c - p_p)."""
+        R_p, p_p = self.world[parent]
+        R_c, p_c = self.world[child]
+        return R_p.T @ R_c, R_p.T @ (p_c - p_p)
+
+    def in_base(self, frame: str) -> Pose:
+        """A frame's pose in ``base`` (position [m], quaternion (w, x, y, z))."""
+        R, p = self.relative(BASE_FRAME, frame)
+        return p, _quat_of(R)
+
+    def transforms(self, stamp_ns: int, reference_base: Pose | None = None) -> dict[str, Any]:
+        """The ``foxglove.FrameTransforms`` of the whole tree, and the reference under ``base`` when known."""
+        out = []
+        for parent, child in ARM_TREE:
+            R, p = self.relative(parent, child)
+            out.append(frame_transform(stamp_ns, parent, child, (p, _quat_of(R))))
+        if reference_base is not None:
+            out.append(frame_transform(stamp_ns, BASE_FRAME, REFERENCE_FRAME, reference_base))
+        return {"transforms": out}
 
 
 class ArmFrames:
@@ -70,38 +105,27 @@ class ArmFrames:
         self.model = model
         self.data = mujoco.MjData(model)
         self.qadr = joint_ids(model)
-        self.base_id = model.body(BASE_FRAME).id
         self._bodies = {name: model.body(name).id for name in (BASE_FRAME, *LINK_NAMES, TOOL_BODY)}
         self._sites = {name: model.site(name).id for name in (FLANGE_SITE, TCP_SITE)}
 
-    def poses_base(self, q_rad: Sequence[float]) -> dict[str, Pose]:
-        """Every arm frame's pose in ``base`` at joint positions ``q_rad`` [rad] (7 values, finite)."""
+    def poses(self, q_rad: Sequence[float]) -> ArmPoses:
+        """The frames at joint positions ``q_rad`` [rad] (7 finite values; anything else raises ``ValueError``)."""
         q = np.asarray(q_rad, dtype=float)
         if q.shape != (len(JOINT_NAMES),) or not np.all(np.isfinite(q)):
             raise ValueError(f"q_rad must be {len(JOINT_NAMES)} finite joint positions [rad], got {q_rad!r}")
-        self.data.qpos[self.qadr] = q
-        mujoco.mj_kinematics(self.model, self.data)
-        world: dict[str, Pose] = {name: (self.data.xpos[i].copy(), self.data.xquat[i].copy())
-                                  for name, i in self._bodies.items()}
-        for name, i in self._sites.items():
-            quat = np.empty(4)
-            mujoco.mju_mat2Quat(quat, self.data.site_xmat[i])
-            world[name] = (self.data.site_xpos[i].copy(), quat)
-        base = world[BASE_FRAME]
-        # Re-expressed in the base frame: the stack's poses are base-relative wherever the model puts the base.
-        return {name: relative_pose(base, world[name]) for name in ARM_FRAMES}
+        d = self.data
+        d.qpos[self.qadr] = q
+        mujoco.mj_kinematics(self.model, d)
+        world = {name: (d.xmat[i].reshape(3, 3).copy(), d.xpos[i].copy()) for name, i in self._bodies.items()}
+        world.update({name: (d.site_xmat[i].reshape(3, 3).copy(), d.site_xpos[i].copy()) for name, i in self._sites.items()})
+        return ArmPoses(world)
+
+    def poses_base(self, q_rad: Sequence[float]) -> dict[str, Pose]:
+        """Every arm frame's pose in ``base`` at ``q_rad`` (the stack's poses are base-relative wherever the model
+        puts the base)."""
+        poses = self.poses(q_rad)
+        return {name: poses.in_base(name) for name in ARM_FRAMES}
 
     def transforms(self, q_rad: Sequence[float], stamp_ns: int, reference_base: Pose | None = None) -> dict[str, Any]:
         """A ``foxglove.FrameTransforms`` message of the whole tree at ``q_rad``, stamped ``stamp_ns``."""
-        return self.transforms_of(self.poses_base(q_rad), stamp_ns, reference_base)
-
-    @staticmethod
-    def transforms_of(poses: dict[str, Pose], stamp_ns: int, reference_base: Pose | None = None) -> dict[str, Any]:
-        """The ``foxglove.FrameTransforms`` of frame poses in base (``poses_base``) and the reference, if known."""
-        transforms = [frame_transform(stamp_ns, parent, child, relative_pose(poses[parent], poses[child]))
-                      for parent, child in ARM_TREE]
-        if reference_base is not None:
-            position, quat = reference_base
-            transforms.append(frame_transform(stamp_ns, BASE_FRAME, REFERENCE_FRAME,
-                                              (np.asarray(position, dtype=float), np.asarray(quat, dtype=float))))
-        return {"transforms": transforms}
+        return self.poses(q_rad).transforms(stamp_ns, reference_base)

@@ -135,12 +135,12 @@ class FoxgloveNode:
 
             self._ring = session.declare_subscriber(self.keys.all, zenoh.handlers.RingChannel(RING_CAPACITY))
         else:
-            bus.subscribe(self.keys.all, self._on_sample)
+            bus.subscribe(self.keys.all, self.on_sample)
         bus.declare_token(self.keys.alive(SOURCE))
 
     # -- zenoh's threads: log the bytes, keep the newest inputs of the view ----------------------------------
 
-    def _on_sample(self, key: str, payload: bytes) -> None:
+    def on_sample(self, key: str, payload: bytes) -> None:
         now = time.time_ns()
         channel = self.channels.get(key)
         if channel is None:
@@ -164,7 +164,7 @@ class FoxgloveNode:
                 sample = handler.recv()
             except Exception:  # the subscriber was undeclared: the ring is closed
                 return
-            self._on_sample(str(sample.key_expr), sample.payload.to_bytes())
+            self.on_sample(str(sample.key_expr), sample.payload.to_bytes())
 
     # -- the worker: derived channels, parameter updates --------------------------------------------------
 

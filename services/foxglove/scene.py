@@ -15,6 +15,7 @@ The commanded and the estimated wrench are drawn as arrows from the TCP, in ``ba
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -22,7 +23,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from common.geometry import matrix_from_quat, quat_from_axis_angle
+from common.geometry import matrix_from_quat
 from common.robot_model import LINK_NAMES, TOOL_BODY
 from services.foxglove.frames import BASE_FRAME, Pose, foxglove_time, quaternion, relative_pose, vector3
 
@@ -153,16 +154,18 @@ class ArrowStyle:
 
 COMMANDED_RGBA = (0.1, 0.45, 0.95, 1.0)
 ESTIMATED_RGBA = (0.9, 0.15, 0.15, 1.0)
-_X = np.array([1.0, 0.0, 0.0])
 
 
-def _quat_x_to(direction: np.ndarray) -> np.ndarray:
-    """The rotation (w, x, y, z) that turns +x (a Foxglove arrow's axis) onto the unit vector ``direction``."""
-    axis = np.cross(_X, direction)
-    s, c = float(np.linalg.norm(axis)), float(_X @ direction)
-    if s < 1e-12:  # parallel or antiparallel to x
-        return np.array([1.0, 0.0, 0.0, 0.0]) if c > 0 else np.array([0.0, 0.0, 0.0, 1.0])
-    return quat_from_axis_angle(axis / s, float(np.arctan2(s, c)))
+def _quat_x_to(d: np.ndarray) -> list[float]:
+    """The shortest rotation (w, x, y, z) that turns +x (a Foxglove arrow's axis) onto the unit vector ``d``.
+
+    From the half-way quaternion: q = (1 + x.d, x cross d) normalised, x cross d = (0, -d_z, d_y).
+    """
+    w, x, y, z = 1.0 + float(d[0]), 0.0, -float(d[2]), float(d[1])
+    norm = math.sqrt(w * w + y * y + z * z)
+    if norm < 1e-9:  # antiparallel to x: half a turn about z
+        return [0.0, 0.0, 0.0, 1.0]
+    return [w / norm, x, y / norm, z / norm]
 
 
 def arrow(origin_m: Sequence[float], vector: Sequence[float], scale: float, rgba: Sequence[float],
