@@ -4,6 +4,7 @@ channels; and the recorder writing the same derived messages. No process, no soc
 from __future__ import annotations
 
 import json
+import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -322,3 +323,72 @@ def test_impctl_up_leaves_the_view_out_on_request():
     assert {"router", "gateway", "controller"} <= set(without.order)
     with pytest.raises(CliError, match="cannot leave router out: .*depend"):
         without_service(load_compose(ROOT / "deploy" / "compose.yaml", {}), "router")
+
+
+@pytest.fixture
+def composed_view():
+    """The view's node on the in-process bus of a composed lockstep stack that steps in the background."""
+    import threading
+
+    from services.composed import ComposedStack
+    from services.foxglove.node import FoxgloveNode
+    from tests.procs import free_port
+
+    stack = ComposedStack(record=("events",))
+    node = FoxgloveNode(stack.bus, stack.config, port=free_port(), timeout_s=1.0)
+    node.start()
+    stop = threading.Event()
+
+    def step() -> None:  # the controller applies a queued update at its next step
+        steps = 0
+        while not stop.is_set():
+            steps += 1
+            stack.run_lockstep(steps)
+            stop.wait(0.002)
+
+    stepper = threading.Thread(target=step, daemon=True)
+    stepper.start()
+    yield stack, node
+    stop.set()
+    stepper.join(5)
+    node.stop()
+    stack.close()
+
+
+def _values(parameters) -> dict:
+    return {p.name: p.get_value() for p in parameters}
+
+
+def test_parameters_go_through_the_controllers_validation(composed_view):
+    stack, node = composed_view
+    name = "controller/stiffness_translational_n_m"
+    assert _values(node.get_parameters([name])) == {name: [500.0, 500.0, 500.0]}
+    assert _values(node.set_parameters({name: [450, 550, 650]}))[name] == [450.0, 550.0, 650.0]
+    assert stack.controller.core.effective_config().stiffness_translational_n_m == [450.0, 550.0, 650.0]
+    # Beyond the bound: saturated by the controller, with its warning; below the minimum: rejected, nothing changes.
+    assert _values(node.set_parameters({name: [9000.0, 550.0, 650.0]}))[name] == [5000.0, 550.0, 650.0]
+    assert _values(node.set_parameters({name: [-1.0, 1.0, 1.0]}))[name] == [5000.0, 550.0, 650.0]
+    assert _values(node.set_parameters({"controller/damping_design": "soft"}))["controller/damping_design"] == "inertia"
+    assert stack.controller.core.effective_config().stiffness_translational_n_m == [5000.0, 550.0, 650.0]
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:  # puts from this thread are delivered by the stepping one
+        events = [(e.source, e.level, e.code, e.message) for e in stack.recorder.messages["events"]
+                  if e.key.endswith("controller/config")]
+        if len(events) >= 3:
+            break
+        time.sleep(0.01)
+    # One event per problem, from who found it: the controller (bounds), the view (a value that does not decode).
+    assert [e[:3] for e in events] == [("controller", "warning", "saturated"), ("controller", "error", "rejected"),
+                                       ("foxglove", "error", "rejected")]
+    assert "below its minimum" in events[1][3] and "Invalid enum value 'soft'" in events[2][3]
+    # The goal service submits through the trajectory's confirming get; with no trajectory service it says so.
+    handler = next(s for s in node.server_services if s.name.endswith("trajectory/goal")).handler
+    with pytest.raises(ValueError, match="nobody answered on lab/iiwa/trajectory/goal"):
+        handler(_Request(b'{"pose": {"position_m": [0.5, 0, 0.4], "quat_wxyz": [0, 0, 1, 0]}}'))
+    with pytest.raises(ValueError, match=r"invalid TrajectoryGoal.*nothing was sent"):
+        handler(_Request(b'{"pose": {"position_m": [0.5, 0, 0.4]}}'))
+
+
+class _Request:
+    def __init__(self, payload: bytes) -> None:
+        self.payload = payload

@@ -118,12 +118,12 @@ class FoxgloveNode:
         self._state: tuple[int, bytes] | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        services = [self._service(relative, message_type) for relative, message_type in SERVICE_INPUTS.items()]
+        self.server_services = [self._service(relative, message_type) for relative, message_type in SERVICE_INPUTS.items()]
         try:
             self.server = foxglove.start_server(
                 name=f"impedance-stack {self.prefix}", host=host, port=port, context=self.context,
                 capabilities=[Capability.Parameters, Capability.Services], server_listener=_Listener(self),
-                supported_encodings=["json"], services=services)
+                supported_encodings=["json"], services=self.server_services)
         except Exception as exc:  # the SDK raises a RuntimeError with the OS's reason
             raise FoxgloveError(f"cannot serve Foxglove on {host}:{port}: {exc} (choose another --port)") from None
         self.port = self.server.port
@@ -219,13 +219,13 @@ class FoxgloveNode:
         before = self.effective_config()
         try:
             update = partial_update(values)
-            accepted, detail = self.submit(self.keys.controller_config, update)
-        except InvalidParameter as exc:
+        except InvalidParameter as exc:  # found here: said on events too (the controller never saw it)
+            self.events.emit("error", "rejected", f"{exc}; nothing was applied", key=self.keys.controller_config)
             accepted, detail = False, [f"{exc}; nothing was applied"]
+        else:  # the controller says on events what it rejected or saturated
+            accepted, detail = self.submit(self.keys.controller_config, update)
         if not accepted:
-            message = f"rejected: {detail[0]}"
-            self.server.publish_status(message, StatusLevel.Error, id="parameters")
-            self.events.emit("error", "rejected", message, key=self.keys.controller_config)
+            self.server.publish_status(f"rejected: {detail[0]}", StatusLevel.Error, id="parameters")
             return self._values(before)
         if detail:
             self.server.publish_status("; ".join(detail), StatusLevel.Warning, id="parameters")
