@@ -172,13 +172,20 @@ def test_stiffness_set_through_the_parameters_is_the_controllers_and_a_bad_one_c
     async def run():
         ws, viewer = await _connect(stack["url"])
         async with ws:
-            status_channel = viewer.channels()["lab/iiwa/controller/status"]["id"]
+            channels = viewer.channels()
+            await viewer.op(op="subscribe", subscriptions=[
+                {"id": 9, "channelId": channels["lab/iiwa/controller/status"]["id"]},
+                {"id": 8, "channelId": channels["lab/iiwa/controller/config"]["id"]}])
+            await viewer.pump(lambda op: False, 0.5)  # the subscriptions take hold
             await viewer.op(op="setParameters", id="good",
                             parameters=[{"name": STIFFNESS, "value": [450.0, 550.0, 650.0], "type": "float64_array"}])
             reply = await viewer.pump(lambda op: op.get("id") == "good", 10)
             assert reply is not None and _parameter(reply, STIFFNESS) == [450.0, 550.0, 650.0]
             assert _effective(bus).stiffness_translational_n_m == [450.0, 550.0, 650.0]
-            await viewer.op(op="subscribe", subscriptions=[{"id": 9, "channelId": status_channel}])
+            # The update itself (a confirming get, tapped) is on the config key's channel, as any viewer sees it.
+            await viewer.pump(lambda op: False, 0.3)
+            updates = [decode(p, ControllerConfig) for _, p in viewer.data.get(8, [])]
+            assert [u.stiffness_translational_n_m for u in updates] == [[450.0, 550.0, 650.0]]
             deadline = time.monotonic() + 20.0
             while time.monotonic() < deadline:  # the stiffness filter (0.1 s of robot time) settles
                 await viewer.pump(lambda op: False, 0.5)

@@ -6,7 +6,8 @@ buffer that zenoh fills without Python (``RING_CAPACITY``; when the view falls b
 dropped): a viewer never holds a publisher of the control loop back. Robot states, controller statuses and
 wrench estimates also feed the ``ArmView`` core; a worker thread turns the newest state into the frame
 transforms, the wrench arrows and (when due, or when a viewer subscribes) the geometry, at ``rate_hz`` and
-only while a viewer subscribes to them.
+only while a viewer subscribes to them. Inputs sent by a confirming get (``impctl``, scripts) are seen through
+the recorder's query tap (``services.recorder.taps``, ``TAPPED_INPUTS``) and logged on their key's channel.
 
 Foxglove parameters ``controller/<field>`` read the controller's effective config (a get on
 ``controller/config``) and set it through the same confirming get ``impctl`` uses: a rejection or a
@@ -36,6 +37,7 @@ from common.robot_model import SimOptions, load_mujoco
 from services.foxglove.core import DERIVED, GEOMETRY_TOPIC, LOG_TOPIC, ArmView, channel_specs, encode_json, log_entry, schema_name
 from services.foxglove.parameters import InvalidParameter, config_parameters, partial_update
 from services.recorder.schemas import message_schema
+from services.recorder.taps import tap_queries
 
 SOURCE = "foxglove"
 DEFAULT_HOST = "127.0.0.1"
@@ -47,6 +49,10 @@ APPLY_WAIT_S = 0.5
 """After an accepted update, how long to wait for the controller to apply it (it does so at its next step)."""
 RING_CAPACITY = 1 << 14
 """Samples zenoh keeps for the view (a few seconds of the stack's traffic) before it drops the oldest."""
+TAPPED_INPUTS = ("controller/config", "controller/wrench", "trajectory/goal", "trajectory/cancel", "trajectory/overlay",
+                 "ft/zero", "gateway/resume")
+"""Inputs whose confirming gets the view shows. Not ``controller/reference``: in lockstep the trajectory sends one
+each step by get, and a tap would make every one of them wait for this process too."""
 SERVICE_INPUTS: dict[str, type[Message]] = {"trajectory/goal": TrajectoryGoal, "trajectory/cancel": TrajectoryCancel}
 _REPLY_SCHEMA = json.dumps({"title": "lab.SubmitReply", "type": "object", "properties": {
     "accepted": {"type": "boolean"}, "warnings": {"type": "array", "items": {"type": "string"}}}}).encode()
@@ -136,6 +142,8 @@ class FoxgloveNode:
             self._ring = session.declare_subscriber(self.keys.all, zenoh.handlers.RingChannel(RING_CAPACITY))
         else:
             bus.subscribe(self.keys.all, self.on_sample)
+        # Confirmed inputs travel as gets: tap them (never answering) so the view shows them too.
+        self._untaps = [tap_queries(bus, f"{self.prefix}/{key}", self.on_sample) for key in TAPPED_INPUTS]
         bus.declare_token(self.keys.alive(SOURCE))
 
     # -- zenoh's threads: log the bytes, keep the newest inputs of the view ----------------------------------
@@ -295,6 +303,12 @@ class FoxgloveNode:
 
     def stop(self) -> None:
         self._stop.set()
+        for untap in self._untaps:
+            try:
+                if untap is not None:
+                    untap()
+            except Exception:  # the session may be closing already
+                pass
         if self._ring is not None:
             try:
                 self._ring.undeclare()
