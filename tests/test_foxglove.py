@@ -392,3 +392,22 @@ def test_parameters_go_through_the_controllers_validation(composed_view):
 class _Request:
     def __init__(self, payload: bytes) -> None:
         self.payload = payload
+
+
+def test_impctl_up_refuses_a_taken_view_port_in_one_line(tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    from tests.procs import free_port
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        busy = s.getsockname()[1]
+        result = subprocess.run([sys.executable, "-m", "services.impctl", "up", "--port", str(free_port()), "--foxglove-port",
+                                 str(busy), "--state-dir", str(tmp_path / "state")], capture_output=True, text=True,
+                                cwd=ROOT, timeout=60)
+    assert result.returncode == 1 and result.stderr.count("\n") == 1, result.stderr
+    assert f"port {busy} on 127.0.0.1 is already in use (another Foxglove live view?)" in result.stderr
+    assert "--no-foxglove" in result.stderr
