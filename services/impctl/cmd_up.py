@@ -22,6 +22,7 @@ from services.impctl.launcher import ROOT, LaunchError, port_in_use
 DEFAULT_COMPOSE = ROOT / "deploy" / "compose.yaml"
 ROBOTS = ("sim", "fri", "fri-mock")
 LAYOUTS = ("composed", "split")
+FOXGLOVE_SERVICE = "foxglove"
 
 
 def register(command) -> None:
@@ -40,8 +41,8 @@ def register(command) -> None:
                    help="leave this service of the compose file out (and what waits for it does not wait)")
 
     p = command("sim", cmd_sim, "`impctl up` for the simulated arm, without the recorder",
-                "The same launch as `impctl up --robot sim --without recorder`: the router and the control services "
-                "of deploy/compose.yaml as local processes.", with_globals=False)
+                "The same launch as `impctl up --robot sim --without recorder --no-foxglove`: the router and the "
+                "control services of deploy/compose.yaml as local processes.", with_globals=False)
     _up_options(p)
     p.set_defaults(robot="sim", address=None, fri_port=30200, without=[])
 
@@ -78,6 +79,9 @@ def _up_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start-timeout", type=float, default=90.0, metavar="S", help="how long start-up may take")
     p.add_argument("--json", action="store_true", help="JSON lines on stdout")
     p.add_argument("--no-echo", action="store_true", help="do not echo the services' output (it is in the logs)")
+    p.add_argument("--foxglove-port", type=int, default=8765, metavar="P",
+                   help="port of the Foxglove live view's WebSocket on 127.0.0.1 (default: %(default)s)")
+    p.add_argument("--no-foxglove", action="store_true", help="do not start the Foxglove live view")
 
 
 def interpolation_env(args: argparse.Namespace) -> dict[str, str]:
@@ -96,6 +100,8 @@ def interpolation_env(args: argparse.Namespace) -> dict[str, str]:
     # fri-mock and the gateway on this machine talk over loopback; a real robot reaches the gateway from outside.
     env["IMP_FRI_BIND"] = "0.0.0.0" if args.robot == "fri" else "127.0.0.1"
     env["IMP_FRI_GATEWAY"] = "127.0.0.1"
+    env["IMP_FOXGLOVE_HOST"] = "127.0.0.1"
+    env["IMP_FOXGLOVE_PORT"] = str(getattr(args, "foxglove_port", 8765))
     return env
 
 
@@ -138,7 +144,11 @@ def cmd_up(args: argparse.Namespace) -> int:
     env = interpolation_env(args)
     profiles = {args.robot, *args.profile, *(["split"] if args.layout == "split" else [])}
     try:
-        deployment = without(load_compose(args.file, env, profiles), args.without)
+        deployment = load_compose(args.file, env, profiles)
+        left_out = [*args.without]
+        if args.no_foxglove and FOXGLOVE_SERVICE in deployment.services and FOXGLOVE_SERVICE not in left_out:
+            left_out.append(FOXGLOVE_SERVICE)
+        deployment = without(deployment, left_out)
     except ComposeError as exc:
         raise CliError(" ".join(str(exc).split())) from None
     robot_config = _robot_config(args)
@@ -150,6 +160,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     if port_in_use(args.port):
         raise CliError(f"port {args.port} on 127.0.0.1 is already in use (another stack or zenoh router?): stop it, "
                        f"or choose another port with --port")
+    if FOXGLOVE_SERVICE in deployment.services and port_in_use(args.foxglove_port):
+        raise CliError(f"port {args.foxglove_port} on 127.0.0.1 is already in use (another Foxglove live view?): choose "
+                       f"another with --foxglove-port, or leave the view out with --no-foxglove")
     if args.detach:
         return _detach(args, state_dir)
     mode = args.mode or robot_config.gateway.mode
@@ -164,6 +177,7 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     args.without = [*args.without, "recorder"]
+    args.no_foxglove = True  # the smaller launch: the router and the control services only
     return cmd_up(args)
 
 
@@ -188,7 +202,9 @@ def _detach(args: argparse.Namespace, state_dir: Path) -> int:
     argv = [sys.executable, "-m", "services.impctl", "up", "-f", args.file, "--robot", args.robot, "--ns", args.ns,
             "--name", args.name, "--port", str(args.port), "--config-dir", args.config_dir, "--recordings",
             args.recordings, "--state-dir", str(state_dir), "--start-timeout", str(args.start_timeout), "--no-echo"]
-    argv += ["--fri-port", str(args.fri_port), "--layout", args.layout]
+    argv += ["--fri-port", str(args.fri_port), "--layout", args.layout, "--foxglove-port", str(args.foxglove_port)]
+    if args.no_foxglove:
+        argv.append("--no-foxglove")
     for name in args.without:
         argv += ["--without", name]
     for flag, value in (("--mode", args.mode), ("--address", args.address), ("--duration", args.duration)):

@@ -74,6 +74,11 @@ FRAME_TRANSFORMS = {"$schema": DIALECT, "title": FRAME_TRANSFORMS_NAME, **_obj(
     {"transforms": {"type": "array", "items": FRAME_TRANSFORM}}, "Transforms between frames at one instant")}
 
 _SPHERE = _obj({"pose": _POSE, "size": _VECTOR3, "color": _COLOR})
+_CUBE = _obj({"pose": _POSE, "size": _VECTOR3, "color": _COLOR})
+_CYLINDER = _obj({"pose": _POSE, "size": _VECTOR3, "bottom_scale": _NUMBER, "top_scale": _NUMBER, "color": _COLOR})
+_ARROW = _obj({"pose": _POSE, "shaft_length": _NUMBER, "shaft_diameter": _NUMBER, "head_length": _NUMBER,
+               "head_diameter": _NUMBER, "color": _COLOR})
+_KEY_VALUE = _obj({"key": {"type": "string"}, "value": {"type": "string"}})
 _LINE = _obj({
     "type": {"type": "integer", "enum": [0, 1, 2], "description": "0 line strip, 1 line loop, 2 line list"},
     "pose": _POSE,
@@ -90,11 +95,11 @@ _ENTITY = _obj({
     "id": {"type": "string"},
     "lifetime": _DURATION,
     "frame_locked": {"type": "boolean"},
-    "metadata": _ANY_LIST,
-    "arrows": _ANY_LIST,
-    "cubes": _ANY_LIST,
+    "metadata": {"type": "array", "items": _KEY_VALUE},
+    "arrows": {"type": "array", "items": _ARROW},
+    "cubes": {"type": "array", "items": _CUBE},
     "spheres": {"type": "array", "items": _SPHERE},
-    "cylinders": _ANY_LIST,
+    "cylinders": {"type": "array", "items": _CYLINDER},
     "lines": {"type": "array", "items": _LINE},
     "triangles": _ANY_LIST,
     "texts": _ANY_LIST,
@@ -105,6 +110,18 @@ SCENE_UPDATE = {"$schema": DIALECT, "title": SCENE_UPDATE_NAME, **_obj(
     {"deletions": _ANY_LIST, "entities": {"type": "array", "items": _ENTITY}}, "Entities to add or replace in a 3D scene")}
 
 
+LOG_NAME = "foxglove.Log"
+LOG = {"$schema": DIALECT, "title": LOG_NAME, **_obj({
+    "timestamp": _TIME,
+    "level": {"type": "integer", "enum": [0, 1, 2, 3, 4, 5], "description": "0 unknown, 1 debug, 2 info, 3 warning, "
+              "4 error, 5 fatal"},
+    "message": {"type": "string"},
+    "name": {"type": "string", "description": "Process or node name"},
+    "file": {"type": "string"},
+    "line": {"type": "integer", "minimum": 0},
+}, "A log message")}
+
+
 def foxglove_schema(name: str) -> bytes:
     """The schema bytes of one of the Foxglove schemas the recorder writes."""
-    return json.dumps({FRAME_TRANSFORMS_NAME: FRAME_TRANSFORMS, SCENE_UPDATE_NAME: SCENE_UPDATE}[name]).encode()
+    return json.dumps({FRAME_TRANSFORMS_NAME: FRAME_TRANSFORMS, SCENE_UPDATE_NAME: SCENE_UPDATE, LOG_NAME: LOG}[name]).encode()
