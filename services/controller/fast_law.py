@@ -68,9 +68,8 @@ class FastImpedanceLaw(ImpedanceLaw):
         # joint Jacobians, which computeJointJacobians then leaves exactly as the reference law sees them.
         Minv = pin.computeMinverse(model, data, q) if inertia or dynamic else self._zero_nn
         pin.computeJointJacobians(model, data, q)
-        pin.updateFramePlacement(model, data, self.frame_id)
+        oMf = pin.updateFramePlacement(model, data, self.frame_id)  # returns the TCP placement: no oMf lookup
         J = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
-        oMf = data.oMf[self.frame_id]
         g = None
         nle = self._zero_nv
         if gains.coriolis or gains.gravity:

@@ -81,6 +81,7 @@ class FtEstimator:
         self.model = pin_model
         self.data = pin_model.createData()
         self.frame_id = pin_model.getFrameId(TCP_SITE)
+        self._lower = np.tril_indices(pin_model.nv, -1)
         self.params = params or FtParams()
         p = self.params
         self._time_constants_s = np.array([p.filter_force_s] * 3 + [p.filter_torque_s] * 3)
@@ -191,7 +192,8 @@ class FtEstimator:
 
         tau_observer = None
         if self._observer_runs:
-            M = np.triu(data.M) + np.triu(data.M, 1).T
+            M = data.M  # Pinocchio fills the upper triangle: mirror it (in place, refilled every call)
+            M[self._lower] = M.T[self._lower]
             # computeAllTerms leaves data.C alone: the Coriolis matrix (with Mdot = C + C^T) is its own pass.
             C = pin.computeCoriolisMatrix(model, data, q, dq)
             beta = data.g - C.T @ dq

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -14,6 +16,8 @@ class LowPass:
     def __init__(self, size: int) -> None:
         self.value = np.zeros(size)
         self.started = False
+        self._blend_for: tuple[float, bytes] | None = None
+        self._blend = np.ones(size)
 
     def reset(self) -> None:
         self.value[:] = 0.0
@@ -24,10 +28,13 @@ class LowPass:
             self.value[:] = target
             self.started = True
             return self.value
-        blend = np.ones_like(self.value)
-        positive = time_constants_s > 0.0
-        blend[positive] = -np.expm1(-max(dt_s, 0.0) / time_constants_s[positive])
-        self.value += blend * (target - self.value)
+        key = (dt_s, time_constants_s.tobytes())
+        if key != self._blend_for:  # the blend depends on dt and T only: computed again when one changes
+            blend = np.ones_like(self.value)
+            positive = time_constants_s > 0.0
+            blend[positive] = -np.expm1(-max(dt_s, 0.0) / time_constants_s[positive])
+            self._blend, self._blend_for = blend, key
+        self.value += self._blend * (target - self.value)
         return self.value
 
 
@@ -39,7 +46,7 @@ def deadband(vector: np.ndarray, width: float) -> np.ndarray:
     """
     if width <= 0.0:
         return vector
-    norm = float(np.linalg.norm(vector))
+    norm = math.sqrt(float(vector @ vector))  # what np.linalg.norm computes for a vector, without its overhead
     if norm >= 2.0 * width:
         return vector
     if norm <= width:

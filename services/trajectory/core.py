@@ -11,6 +11,7 @@ profiles): no jump and no restart from rest. Goals are checked for reachability 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import msgspec
@@ -334,8 +335,10 @@ class TrajectoryGenerator:
         plan, goal = a.plan, a.goal
         elapsed = (state.seq - a.start_seq) * self._dt
         offset = target_position - base.position_m  # the overlay's share of the reference
-        err_p = float(np.linalg.norm(measured_p - (plan.p_goal + offset)))
-        err_r = float(np.linalg.norm(orientation_error(measured_q, plan.q_goal)))
+        # |x| as sqrt(x . x), what np.linalg.norm computes for a vector, without its per-call overhead.
+        d_p = measured_p - (plan.p_goal + offset)
+        d_r = orientation_error(measured_q, plan.q_goal)
+        err_p, err_r = math.sqrt(float(d_p @ d_p)), math.sqrt(float(d_r @ d_r))
         if elapsed >= plan.duration_s:
             if a.cancelling:
                 self._finish("cancelled", "stopped within the limits")

@@ -211,7 +211,8 @@ class CartesianPlan:
             # No cross rotation (the usual case, from rest): q = exp(n theta) q0 about the fixed axis n.
             n = R[0]
             quat = quat_normalize(quat_multiply(quat_exp(n * xr[0]), self.q0))
-            return Sample(position, quat, np.r_[vt @ T, n * vr[0]], np.r_[at @ T, n * ar[0]], float(xt[0]), float(xr[0]))
+            return Sample(position, quat, np.concatenate((vt @ T, n * vr[0])), np.concatenate((at @ T, n * ar[0])),
+                          float(xt[0]), float(xr[0]))
         rho = xr[1:] @ R[1:]
         n = R[0]
         q_cross = quat_exp(rho)
@@ -221,7 +222,8 @@ class CartesianPlan:
         omega_cross = _left_jacobian(rho) @ (vr[1:] @ R[1:])
         omega = omega_cross + omega_path
         alpha = ar[1:] @ R[1:] + rot_cross @ n * ar[0] + cross3(omega_cross, omega_path)
-        return Sample(position, quat, np.r_[vt @ T, omega], np.r_[at @ T, alpha], float(xt[0]), float(xr[0]))
+        return Sample(position, quat, np.concatenate((vt @ T, omega)), np.concatenate((at @ T, alpha)), float(xt[0]),
+                      float(xr[0]))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
