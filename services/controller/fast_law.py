@@ -46,6 +46,7 @@ class FastImpedanceLaw(ImpedanceLaw):
         self._zero_nn = np.zeros((self.nv, self.nv))
         if self.compiled and self_check:
             self.check_against_reference()
+            kernel.warm_up()
 
     def compute(
         self,

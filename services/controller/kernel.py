@@ -417,3 +417,14 @@ def torque_guard(tau, feedforward, has_feedforward, last, limit, step, out):
         out[j] = clamped
         last[j] = clamped - feedforward[j] if use_ff else clamped
     return (1 if non_finite else 0) | (2 if rate_limited else 0) | (4 if torque_limited else 0)
+
+
+def warm_up() -> None:
+    """Compile (or load from the disk cache) the filter and guard kernels now, not at their first use in a step.
+
+    The law's kernel is compiled by ``FastImpedanceLaw``'s construction check, for every option."""
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    slerp_into(q, np.array([0.0, 1.0, 0.0, 0.0]), 0.5, np.empty(4))
+    zeros = np.zeros(7)
+    for has_feedforward in (False, True):
+        torque_guard(zeros, zeros, has_feedforward, np.zeros(7), np.ones(7), 1.0, np.empty(7))
