@@ -179,3 +179,31 @@ def test_compiled_torque_guard_equals_the_reference():
         assert (a.rate_limited, a.torque_limited, a.non_finite) == (b.rate_limited, b.torque_limited, b.non_finite)
         seen.add((a.rate_limited, a.torque_limited, a.non_finite))
     assert {(True, True, False), (True, False, False), (True, False, True)} <= seen  # every branch was taken
+
+
+def _closed_loop_torques(steps: int) -> np.ndarray:
+    from common.messages import Pose, PoseReference
+    from services.controller.core import ImpedanceController
+    from services.gateway.sim_core import SimRobot
+
+    sim, ctrl = SimRobot(), ImpedanceController(MODEL)
+    start = sim.state().pose_tool_base
+    taus = []
+    for k in range(steps):
+        if k == 20:  # a step reference with a turn: the filter slerps, the guard rate-limits
+            ctrl.submit(PoseReference(pose_base=Pose([start.position_m[0], start.position_m[1] + 0.03,
+                                                      start.position_m[2]], [0.0, 0.0, 1.0, 0.0]), seq=sim.seq))
+        result = ctrl.step(sim.state())
+        taus.append(result.command.tau_nm)
+        sim.step(np.asarray(result.command.tau_nm))
+    return np.array(taus)
+
+
+def test_without_numba_the_controller_runs_the_reference_with_the_same_torques(monkeypatch, caplog):
+    compiled = _closed_loop_torques(300)
+    monkeypatch.setattr(kernel, "COMPILED", False)  # as when numba cannot be imported
+    with caplog.at_level("WARNING"):
+        reference = _closed_loop_torques(300)
+    assert "reference impedance law" in caplog.text
+    assert np.max(np.abs(compiled)) > 1.0  # the arm was driven
+    assert np.max(np.abs(compiled - reference)) <= 1e-12 * np.max(np.abs(reference))

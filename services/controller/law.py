@@ -12,6 +12,9 @@ Damping (eq. 2.30): ``unit_mass`` is ``D = 2 zeta sqrt(K)`` per axis, critical o
 ``inertia`` is the factorisation design ``D = Lambda^1/2 Z K^1/2 + K^1/2 Z Lambda^1/2`` with
 ``Z = diag(zeta)``, which is critical along every axis at zeta = 1 for the arm's own Cartesian inertia.
 Every matrix inverse is a 6x6 or 7x7 solve (no per-call SVD).
+
+This is the readable reference formulation. The controller runs ``FastImpedanceLaw``
+(``services/controller/fast_law.py``): the same equations as one compiled kernel, tested equal to this one.
 """
 
 from __future__ import annotations
