@@ -201,6 +201,9 @@ def _closed_loop_torques(steps: int) -> np.ndarray:
 
 def test_without_numba_the_controller_runs_the_reference_with_the_same_torques(monkeypatch, caplog):
     compiled = _closed_loop_torques(300)
+    # The controller's calls match the types compiled at construction: no compile can stall a control step.
+    for function in (kernel.impedance_torque, kernel.slerp_into, kernel.torque_guard):
+        assert len(function.signatures) == 1, function.signatures
     monkeypatch.setattr(kernel, "COMPILED", False)  # as when numba cannot be imported
     with caplog.at_level("WARNING"):
         reference = _closed_loop_torques(300)
