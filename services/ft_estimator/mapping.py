@@ -16,6 +16,7 @@ quality figure, so they are needed anyway.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,8 +50,12 @@ def wrench_from_torques(J: np.ndarray, tau_nm: np.ndarray, sigma_start: float, d
     lam = damping_for(sigma_min, sigma_start, damping_max)
     denominator = s * s + lam * lam
     # An exact zero singular value with no damping configured: that direction is not observable, drop it.
-    gain = np.divide(s, denominator, out=np.zeros_like(s), where=denominator > 0.0)
+    if denominator[-1] > 0.0:  # the smallest is last: every direction observable (the usual case)
+        gain = s / denominator
+    else:
+        gain = np.divide(s, denominator, out=np.zeros_like(s), where=denominator > 0.0)
     wrench = U @ (gain * (Vt @ tau_nm))
     condition = CONDITION_CAP if sigma_min * CONDITION_CAP <= sigma_max else sigma_max / sigma_min
-    residual = float(np.linalg.norm(tau_nm - J.T @ wrench))
+    r = tau_nm - J.T @ wrench
+    residual = math.sqrt(float(r @ r))  # np.linalg.norm's value, without its per-call overhead
     return Mapped(wrench, float(condition), sigma_min, lam, residual)
