@@ -9,6 +9,8 @@ period for the command of the current state, then applies it, the previous state
 
 from __future__ import annotations
 
+import gc
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -208,6 +210,12 @@ class GatewayNode:
             else:
                 self._realtime_loop()
             return
+        if self.gateway.mode == "realtime":
+            gc.collect()
+            gc.freeze()  # what exists now (models, modules) is never scanned again: shorter collection pauses
+            # Another thread holding the GIL (a zenoh callback, the bus's outbox) keeps it for up to the switch
+            # interval, 5 ms by default, while the clock waits to wake: ask for a hand-over after 0.2 ms instead.
+            sys.setswitchinterval(0.0002)
         target = self._kick_loop if self.gateway.mode == "lockstep" else self._realtime_loop
         thread = threading.Thread(target=target, name=f"gateway-{self.gateway.mode}", daemon=True)
         self._threads.append(thread)
