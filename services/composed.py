@@ -47,7 +47,10 @@ class ReplyPathBus(Bus):
         return None if self._command is None else decode(self._command, JointTorqueCommand)
 
     def publisher(self, key: str, *, control: bool = False):
-        put = self.bus.publisher(key, control=control)
+        # The controller publishes on the reply path's thread: that thread must not take over deliveries to the
+        # other cores (a state queued meanwhile would run the trajectory generator before the reply is sent).
+        aside = getattr(self.bus, "publisher_aside", None)
+        put = aside(key, control=control) if aside is not None else self.bus.publisher(key, control=control)
         if key != self.keys.command:
             return put
 

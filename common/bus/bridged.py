@@ -65,6 +65,18 @@ class BridgedBus(LocalBus):
 
         return put
 
+    def publisher_aside(self, key: str, *, control: bool = False) -> Publisher:
+        """A publisher for a thread that must not be held up by deliveries (the FRI reply path): its puts go
+        out as usual, but are delivered inside the process by the inbox thread (or by the thread delivering
+        now), never by the caller."""
+        remote = self._remote_put(key, control)
+
+        def put(payload: bytes) -> None:
+            self._send(remote, payload)
+            self._from_remote(key, payload, None)
+
+        return put
+
     def put(self, key: str, payload: bytes) -> None:
         self._send(self._remote_put(key, True), payload)
         self._deliver(key, payload, None)
@@ -128,7 +140,7 @@ class BridgedBus(LocalBus):
         super().subscribe(key_expr, callback)
         self.remote.subscribe(key_expr, lambda k, p: self._from_remote(k, p, callback), remote_only=True)
 
-    def _from_remote(self, key: str, payload: bytes, target: Callback) -> None:
+    def _from_remote(self, key: str, payload: bytes, target: Target) -> None:
         with self._lock:
             if self._busy:
                 self._items.append((key, payload, target))
