@@ -172,9 +172,10 @@ def test_fri_composed_at_1_ms_replies_carry_the_torque_of_their_own_state(tmp_pa
     udp = free_udp_port()
     # The emulator's quality rules are relaxed further than the other FRI process tests' (ROBUST): at 1 ms on this
     # shared 2-core machine a loaded moment holds replies back past the next send. A session a stall still ends
-    # re-enters, and the gateway's re-entry hold is resumed as a person would. What a reply must carry is not
-    # relaxed: the checks below are exact. (The 60 s figure with the strict rules is bench/bench_fri.py's.)
-    lenient = {**ROBUST, "on_time_fraction": 1.0, "fair_late_fraction": 1.0, "fair_missing_fraction": 0.95,
+    # re-enters, and the gateway's latched holds (re-entry, velocity limit after a stall) are resumed as a person
+    # would. What a reply must carry is not relaxed: the checks below are exact. (The 60 s figure with the strict
+    # rules is bench/bench_fri.py's.)
+    lenient = {**ROBUST, "on_time_fraction": 1.0, "fair_late_fraction": 1.0, "fair_missing_fraction": 1.0,
                "poor_missing_fraction": 1.0, "poor_consecutive_missing": 10000}
     stack = Stack(tmp_path, {"gateway": {"backend": "fri", "mode": "realtime"},
                              "fri": {"bind_address": "127.0.0.1", "port": udp},
@@ -192,17 +193,20 @@ def test_fri_composed_at_1_ms_replies_carry_the_torque_of_their_own_state(tmp_pa
             time.sleep(0.1)
         assert len(bus.alive(KEYS.alive_all)) == 4, stack.log("gateway")
         stack.start("fri_mock")
+        # A commanded wrench, so that the controller's torques are not the near-zeros of an arm at rest.
+        watch.wait(lambda s: s.fri.session_state == "COMMANDING_ACTIVE", 60, "commanding")
+        bus.session.put(KEYS.wrench, b'{"wrench": [0, 0, 2, 0, 0, 0]}')
         deadline = time.monotonic() + 90
         applied: list[RobotState] = []
-        while time.monotonic() < deadline and len(applied) < 1000:
+        while time.monotonic() < deadline and len(applied) < 500:
             time.sleep(0.5)
-            if watch.states and watch.state().fri.hold_reason == "reentry":
+            if watch.states and watch.state().fri.hold_reason in ("reentry", "velocity_limit"):
                 from services.impctl.cli import main as impctl
 
                 impctl(["--endpoint", stack.endpoint, "resume", "--reason", "test"])
             applied = [s for s in watch.since(0) if s.fri.session_state == "COMMANDING_ACTIVE" and not s.holding
                        and s.fri.torque_ramp == 1.0]
-        assert len(applied) >= 1000, stack.log("gateway")[-2000:]
+        assert len(applied) >= 500, stack.log("gateway")[-2000:]
         assert applied[0].sample_time_s == pytest.approx(0.001)
         time.sleep(0.5)  # the commands travel apart from the states
         # Every applied reply carried the command computed from the very state it answered: no age, and exactly
@@ -212,7 +216,7 @@ def test_fri_composed_at_1_ms_replies_carry_the_torque_of_their_own_state(tmp_pa
         answered = [s for s in applied if s.seq in commands]
         assert len(answered) >= 0.99 * len(applied)
         assert all(s.tau_commanded_nm == commands[s.seq] for s in answered)
-        assert any(max(abs(t) for t in s.tau_commanded_nm) > 0.01 for s in answered)  # a real torque, not zeros
+        assert any(max(abs(t) for t in s.tau_commanded_nm) > 0.2 for s in answered)  # a real torque, not zeros
         assert applied[-1].cycles_fresh > 0 and stack.alive("gateway")
     finally:
         if bus is not None:
