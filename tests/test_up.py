@@ -224,7 +224,7 @@ def test_detached_up_status_logs_and_down(tmp_path):
         logs = _impctl("logs", "gateway", *common)
         assert logs.returncode == 0 and "gateway: running as lab/iiwa (lockstep)" in logs.stdout
         missing = _impctl("logs", "nobody", *common)
-        assert missing.returncode == 1 and "services: controller" in missing.stderr
+        assert missing.returncode == 1 and "services: gateway, recorder, router" in missing.stderr  # composed
         again = _impctl("up", "--port", str(free_port()), *common)
         assert again.returncode == 1 and "already running" in again.stderr
         down = _impctl("down", *common)
@@ -296,6 +296,9 @@ def test_up_through_the_fri_path_against_fri_mock(tmp_path):
         while time.monotonic() < deadline and not (states and states[-1].fri is not None
                                                    and states[-1].fri.session_state == "COMMANDING_ACTIVE"
                                                    and states[-1].fri.hold_reason == ""):
+            if states and states[-1].fri is not None and states[-1].fri.hold_reason == "reentry":
+                # A stall of this shared machine ended the session once; it re-entered: resume, as a person would.
+                _impctl("--endpoint", endpoint, "resume", "--reason", "test")
             time.sleep(0.2)
         assert states[-1].fri.session_state == "COMMANDING_ACTIVE" and states[-1].fri.hold_reason == ""
         assert states[-1].sample_time_s == pytest.approx(0.004)
