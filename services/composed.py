@@ -130,31 +130,38 @@ class Composition:
         self.gateway.stop()
 
 
-def robot_process(remote: Bus, config: StackConfig) -> Composition:
-    """The composed layout's robot process on ``remote`` (its zenoh session): the gateway, controller,
-    trajectory generator and FT estimator on a ``BridgedBus``. Refuses to start beside a controller that
-    already runs (two controllers must never command one robot)."""
-    from common.bus.bridged import BridgedBus
+class RobotProcess:
+    """The composed layout's robot process on ``remote`` (its zenoh session): the gateway, controller, trajectory
+    generator and FT estimator on a ``BridgedBus``. Refuses to start beside a controller or gateway that already
+    runs for this robot (two controllers must never command one robot)."""
 
-    keys = Keys(config.ns, config.robot)
-    others = [k for k in remote.alive(keys.alive_all, timeout_s=0.5)
-              if k.rsplit("/", 1)[-1] in ("gateway", *ROBOT_SERVICES)]
-    if others:
-        raise ValueError(f"{', '.join(others)} already run(s) as {keys.prefix}: the composed robot process runs "
-                         "them itself (stop them, or use the split layout)")
-    # Lockstep waits for every participant anyway: publish on zenoh inline, which also paces the loop to what
-    # the transport takes. On a clock (realtime, FRI) the control loop must never wait for the transport.
-    deferred = config.gateway.mode == "realtime" or config.gateway.backend == "fri"
-    bus = BridgedBus(remote, deferred=deferred)
-    composition = Composition(bus, config)
-    stop = composition.stop
+    def __init__(self, remote: Bus, config: StackConfig) -> None:
+        from common.bus.bridged import BridgedBus
 
-    def stop_all() -> None:
-        stop()
-        bus.close()
+        keys = Keys(config.ns, config.robot)
+        others = [k for k in remote.alive(keys.alive_all, timeout_s=0.5)
+                  if k.rsplit("/", 1)[-1] in ("gateway", *ROBOT_SERVICES)]
+        if others:
+            raise ValueError(f"{', '.join(others)} already run(s) as {keys.prefix}: the composed robot process runs "
+                             "them itself (stop them, or use the split layout)")
+        # Lockstep waits for every participant anyway: publish on zenoh inline, which also paces the loop to what
+        # the transport takes. On a clock (realtime, FRI) the control loop must never wait for the transport.
+        deferred = config.gateway.mode == "realtime" or config.gateway.backend == "fri"
+        self.bus = BridgedBus(remote, deferred=deferred)
+        self.composition = Composition(self.bus, config)
+        self.names = self.composition.names
 
-    composition.stop = stop_all  # the bridge's threads end with the process's nodes
-    return composition
+    def start(self) -> None:
+        self.composition.start()
+
+    def stop(self) -> None:
+        self.composition.stop()
+        self.bus.close()  # the bridge's threads end with the nodes
+
+
+def robot_process(remote: Bus, config: StackConfig) -> RobotProcess:
+    """``python -m services.gateway --layout composed``: see ``RobotProcess``."""
+    return RobotProcess(remote, config)
 
 
 # -- whole sessions in one process, for tests and benchmarks ------------------------------------------

@@ -236,3 +236,13 @@ def test_a_put_aside_is_delivered_by_the_bridge_not_by_the_caller():
         assert threads == ["bus-inbox"] and remote.sent == [("k", b"x")]
     finally:
         bus.close()
+
+
+def test_the_robot_process_refuses_to_start_beside_a_running_controller():
+    from common.config import StackConfig
+    from services.composed import RobotProcess
+
+    remote = _Remote()
+    remote.declare_token("lab/iiwa/@alive/controller")
+    with pytest.raises(ValueError, match="lab/iiwa/@alive/controller already run.*use the split layout"):
+        RobotProcess(remote, StackConfig())
