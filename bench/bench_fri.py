@@ -41,7 +41,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import msgspec  # noqa: E402
 import numpy as np  # noqa: E402
-from bench_stack import child_env, free_port, stop_pid  # noqa: E402
+from bench_stack import child_env, free_port, stop_pid, wait_for_text  # noqa: E402
 
 
 def stats(values_us) -> dict:
@@ -187,7 +187,7 @@ def bench_stack(duration_s: float, period_ms: int, spin_us: float, priority: int
 
     try:
         start("-m", "services.router", "--listen", endpoint)
-        time.sleep(1.0)
+        wait_for_text(tmp / "services.router.log", "listening", procs[0], "router", 60)
         if layout == "composed":
             start("-m", "services.gateway", "--config", str(path), "--layout", "composed")
         else:
