@@ -128,9 +128,8 @@ class BridgedBus(LocalBus):
                 if target is not None:
                     target(k, p)
                     continue
-                for expr, callback in list(self._subscribers):
-                    if key_matches(expr, k):
-                        callback(k, p)
+                for callback in self._matching(k):
+                    callback(k, p)
         except BaseException:
             with self._lock:
                 self._busy = False

@@ -20,6 +20,7 @@ class LocalBus(Bus):
         self._queryables: list[tuple[str, QueryHandler]] = []
         self._tokens: set[str] = set()
         self._queue: deque[tuple[str, bytes]] = deque()
+        self._matching_cache: dict[str, list[Callback]] = {}
         self._delivering = False
         self.closed = False
 
@@ -39,14 +40,21 @@ class LocalBus(Bus):
         try:
             while self._queue:
                 k, p = self._queue.popleft()
-                for expr, callback in list(self._subscribers):
-                    if key_matches(expr, k):
-                        callback(k, p)
+                for callback in self._matching(k):
+                    callback(k, p)
         finally:
             self._delivering = False
 
+    def _matching(self, key: str) -> list[Callback]:
+        """The subscribers of ``key`` in subscription order (matched once per key: a step puts the same keys)."""
+        found = self._matching_cache.get(key)
+        if found is None:
+            found = self._matching_cache[key] = [cb for expr, cb in self._subscribers if key_matches(expr, key)]
+        return found
+
     def subscribe(self, key_expr: str, callback: Callback) -> None:
         self._subscribers.append((key_expr, callback))
+        self._matching_cache = {}
 
     def queryable(self, key: str, handler: QueryHandler) -> None:
         self._queryables.append((key, handler))
@@ -70,6 +78,7 @@ class LocalBus(Bus):
 
     def close(self) -> None:
         self._subscribers.clear()
+        self._matching_cache = {}
         self._queryables.clear()
         self._tokens.clear()
         self.closed = True
