@@ -187,7 +187,9 @@ def up_realtime(workdir: Path, layout: str, window_s: float) -> dict:
         up.wait_ready()
         watch = StateWatch(up.endpoint, "lab/iiwa/robot/state")
         watch.bus.subscribe("lab/iiwa/events", lambda k, p: holds.append(decode(p, Event)))
-        watch.wait(lambda s: s.cycles_fresh > 100, 30, [])
+        watch.wait(lambda s: True, 30, [])
+        # At most 30 s for the commands to be applied: a layout that never gets them in time is a result.
+        watch.wait(lambda s: s.cycles_fresh > 100, 30, [], required=False)
         time.sleep(0.5)
         t0, s0, _ = watch.snapshot()
         goal = up.impctl("goto", "0", "0.05", "0", "--relative", "--wait", "--id", "bench")
