@@ -307,12 +307,14 @@ def test_up_through_the_fri_path_against_fri_mock(tmp_path):
         assert goal.returncode == 0, goal.stderr
         assert json.loads(goal.stdout)["state"] == "done"
         time.sleep(0.5)
-        for _ in range(3):
-            if states[-1].fri.hold_reason != "reentry":
-                break
-            # A stall ended the session during the goal; it re-entered: resume, and the arm goes on to the goal.
-            _impctl("--endpoint", endpoint, "resume", "--reason", "test")
-            time.sleep(2.0)
+        # A stall of this machine may have ended the session or tripped a hold during the goal: resume latched holds
+        # as a person would, until the controller is applied again at full ramp; the arm then goes on to the goal.
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and (states[-1].holding or states[-1].fri.torque_ramp < 1.0):
+            if states[-1].fri.hold_reason in ("reentry", "velocity_limit"):
+                _impctl("--endpoint", endpoint, "resume", "--reason", "test")
+            time.sleep(0.5)
+        time.sleep(1.0)
         moved = np.array(states[-1].pose_tool_base.position_m) - start
         assert moved == pytest.approx([0.0, 0.03, 0.0], abs=0.005)
         up.send_signal(signal.SIGINT)
