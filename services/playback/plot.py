@@ -36,13 +36,29 @@ def _series(side_a, side_b, key: str, path: str, options: DiffOptions, max_point
     return ta.seq[ia], av, bv
 
 
-def write_plot(report: dict[str, Any], out: str | Path, options: DiffOptions, rows: int = 4, sides=None) -> Path:
-    """Plot up to ``rows`` of the report's worst numeric fields; ``sides`` reuses already loaded files."""
+def pyplot():
+    """matplotlib's pyplot on the Agg backend: files only, no display needed."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def save_figure(plt, fig, out: Path, dpi: int = 90) -> None:
+    """Write ``fig`` to ``out`` and close it; a path that cannot be written is a ``RecordingError``."""
+    try:
+        fig.savefig(out, dpi=dpi)
+    except OSError as exc:
+        raise RecordingError(f"{out}: cannot write the plot: {exc.strerror or exc}") from None
+    finally:
+        plt.close(fig)
+
+
+def write_plot(report: dict[str, Any], out: str | Path, options: DiffOptions, rows: int = 4, sides=None) -> Path:
+    """Plot up to ``rows`` of the report's worst numeric fields; ``sides`` reuses already loaded files."""
+    plt = pyplot()
     out = Path(out)
     numeric = [w for w in report["worst"] if w["kind"] == "numeric"][:rows]
     if sides is None and numeric:
@@ -81,10 +97,5 @@ def write_plot(report: dict[str, Any], out: str | Path, options: DiffOptions, ro
         right.set_xlabel("seq")
     fig.suptitle(f"A {Path(report['a']['file']).name}   vs   B {Path(report['b']['file']).name}", fontsize=10)
     fig.tight_layout()
-    try:
-        fig.savefig(out, dpi=90)
-    except OSError as exc:
-        raise RecordingError(f"{out}: cannot write the plot: {exc.strerror or exc}") from None
-    finally:
-        plt.close(fig)
+    save_figure(plt, fig, out)
     return out
