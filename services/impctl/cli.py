@@ -21,7 +21,7 @@ import msgspec
 
 from common.bus import BusError
 from common.config import ConfigError
-from common.messages import Event
+from impedance_stack.errors import StackError
 from services.impctl import build, cmd_trajectory, render
 from services.impctl.errors import CliError
 
@@ -299,24 +299,8 @@ def cmd_perturb(args: argparse.Namespace, watch_s: float = 0.3) -> int:
     message = build.perturbation(args.values, body=args.body, point=args.point, frame=args.frame,
                                  duration=args.duration, clear=args.clear)
     with _client(args) as client:
-        if "gateway" not in client.alive():
-            raise CliError(f"no gateway is alive on {client.keys.prefix}: perturbations need the simulated robot "
-                           "(start it with `impctl sim`)")
-        events = client.event_queue()
-        client.put(client.keys.perturb, message)
-        deadline = time.monotonic() + watch_s
-        warnings, reason = [], None
-        while (left := deadline - time.monotonic()) > 0 and reason is None:
-            try:
-                event = events.get(timeout=left)
-            except queue.Empty:
-                break
-            if isinstance(event, Event) and event.key == client.keys.perturb:
-                if event.code == "rejected":
-                    reason = event.message
-                elif event.level == "warning":
-                    warnings.append(event.message)
-        key = client.keys.perturb
+        result = client.send_perturbation(message, watch_s)
+    key, warnings, reason = result.key, result.warnings, None if result.accepted else result.reason
     if args.json:
         data = {"command": "perturb", "key": key, "accepted": reason is None, "warnings": warnings,
                 "sent": build.given_fields(message)}
@@ -379,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except CliError as exc:
+    except StackError as exc:  # CliError is one
         print(f"impctl: {_one_line(exc)}", file=sys.stderr, flush=True)
         return exc.code
     except (BusError, ConfigError, ValueError) as exc:

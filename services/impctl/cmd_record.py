@@ -165,19 +165,12 @@ def cmd_record(args: argparse.Namespace) -> int:
     from services.impctl.client import Client
 
     with Client(args.endpoint, args.ns or "lab", args.robot or "iiwa", args.timeout) as client:
-        control = client.keys.key("recorder", "control")
         if "recorder" not in client.alive():
             if args.action != "start":
                 raise CliError(f"no recorder is alive on {client.keys.prefix}: start one with `impctl record start` "
                                "or `python -m services.recorder`")
             _launch_recorder(args, client)
-        replies = client.bus.get(control, payload=json.dumps({"action": args.action}).encode(), timeout_s=max(args.timeout, 10.0))
-    if not replies:
-        raise CliError(f"the recorder did not answer on {control}")
-    _, payload, ok = replies[0]
-    if not ok:
-        raise CliError(f"the recorder refused {args.action}: {payload.decode(errors='replace')}")
-    status = json.loads(payload)
+        status = client.recorder_control(args.action, timeout_s=max(args.timeout, 10.0))
     if args.json:
         _print_json(status)
     else:

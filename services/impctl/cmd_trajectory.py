@@ -9,20 +9,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import queue
 import sys
-import time
 from typing import Any
 
 import msgspec
 
-from common.codec import InvalidMessage, decode, encode
 from common.messages import (
     TRAJECTORY_END_STATES,
     Message,
-    Pose,
     TrajectoryCancel,
-    TrajectoryGoal,
     TrajectoryOverlay,
     TrajectoryStatus,
 )
@@ -90,59 +85,27 @@ def _plane_options(p: argparse.ArgumentParser) -> None:
 
 
 def submit(client, key: str, message: Message) -> dict[str, Any]:
-    """Confirming get to the trajectory service; returns its reply or raises ``CliError`` with the reason."""
-    replies = client.bus.get(key, payload=encode(message), timeout_s=client.timeout_s)
-    if not replies:
-        raise CliError(f"no trajectory service answered on {key} within {client.timeout_s:g} s: {HINT}")
-    _, payload, ok = replies[0]
-    if not ok:
-        raise CliError(f"rejected by the trajectory service: {payload.decode('utf-8', errors='replace')}")
-    try:
-        return json.loads(payload)
-    except ValueError:
-        raise CliError(f"unexpected reply from {key}: {payload[:200]!r}") from None
+    """Confirming get to the trajectory service; returns its reply or raises with the reason."""
+    return client.request(key, message, "trajectory service", HINT)
 
 
-def _status_queue(client) -> queue.Queue:
-    statuses: queue.Queue = queue.Queue()
-
-    def on_status(key: str, payload: bytes) -> None:
-        try:
-            statuses.put(decode(payload, TrajectoryStatus))
-        except InvalidMessage:
-            pass
-
-    client.bus.subscribe(client.keys.trajectory_status, on_status)
-    return statuses
+def _status_queue(client):
+    return client.trajectory_statuses()
 
 
-def wait_for(client, statuses: queue.Queue, goal_id: str, duration_s: float | None, *, json_out: bool,
+def wait_for(client, statuses, goal_id: str, duration_s: float | None, *, json_out: bool,
              settle_s: float = 30.0, overlay: bool = False) -> int:
     """Follow the status of ``goal_id`` until it ends; a progress bar on stderr when it is a terminal."""
     show = sys.stderr.isatty() and not json_out
-    limit = time.monotonic() + (duration_s or 0.0) * 3.0 + settle_s + client.timeout_s
-    last: TrajectoryStatus | None = None
-    seen = False
-    while time.monotonic() < limit:
-        try:
-            status = statuses.get(timeout=0.5)
-        except queue.Empty:
-            continue
-        mine = status.overlay_id == goal_id if overlay else status.goal_id == goal_id
-        if overlay and seen and not mine:
-            return _finish(status, "done", json_out)  # the overlay is over
-        if not mine:
-            continue
-        seen, last = True, status
+
+    def draw(status: TrajectoryStatus) -> None:
         if show:
-            sys.stderr.write("\r" + render.progress_line(status))
+            sys.stderr.write("\r" + render.progress_line(status) + ("\n" if status.state in TERMINAL else ""))
             sys.stderr.flush()
-        if status.state in TERMINAL:
-            if show:
-                sys.stderr.write("\n")
-            return _finish(status, status.state, json_out)
-    raise CliError(f"{goal_id}: no end within the expected time" + (f" (last state {last.state})" if last else
-                                                                    " (no status at all: is the trajectory service running?)"))
+
+    status = client.wait_goal(statuses, goal_id, duration_s, overlay=overlay, settle_s=settle_s, on_status=draw)
+    # An overlay that ended while the motion goes on: its own last status, reported as done.
+    return _finish(status, status.state if status.state in TERMINAL else "done", json_out)
 
 
 def _finish(status: TrajectoryStatus, state: str, json_out: bool) -> int:
@@ -155,20 +118,13 @@ def _finish(status: TrajectoryStatus, state: str, json_out: bool) -> int:
 
 def goto(args: argparse.Namespace, client) -> int:
     """``impctl goto`` through the trajectory service."""
-    if args.relative or args.frame == "tool":
-        frame = "relative_tool" if args.frame == "tool" else "relative_base"
-        quat = build.rotation_quat(args.quat, args.rpy)
-        pose = Pose([float(args.x), float(args.y), float(args.z)],
-                    [1.0, 0.0, 0.0, 0.0] if quat is None else [float(v) for v in quat])
-    else:
-        frame = "base"
-        current = client.latest_state().pose_tool_base if args.quat is None and args.rpy is None else None
-        pose = build.target_pose([args.x, args.y, args.z], quat=args.quat, rpy=args.rpy, current=current)
-    fields = {"v_max_m_s": args.v_max, "a_max_m_s2": args.a_max, "j_max_m_s3": args.j_max,
+    from impedance_stack.client import goal_message
+
+    limits = {"v_max_m_s": args.v_max, "a_max_m_s2": args.a_max, "j_max_m_s3": args.j_max,
               "omega_max_rad_s": args.omega_max, "alpha_max_rad_s2": args.alpha_max}
-    goal = TrajectoryGoal(goal_id=args.goal_id, pose=pose, frame=frame, sync=not args.no_sync, source="impctl",
-                          **({"profile": args.profile} if args.profile else {}),
-                          **{k: v for k, v in fields.items() if v is not None})
+    goal = goal_message(client, [args.x, args.y, args.z], args.quat, rpy=args.rpy, relative=args.relative, frame=args.frame,
+                        goal_id=args.goal_id, profile=args.profile, sync=not args.no_sync, limits=limits)
+    pose, frame = goal.pose, goal.frame
     statuses = _status_queue(client) if args.wait else None
     reply = submit(client, client.keys.trajectory_goal, goal)
     if args.json and not args.wait:
@@ -186,9 +142,7 @@ def goto(args: argparse.Namespace, client) -> int:
 
 def cancel_running(client) -> None:
     """Before a direct reference: stop the trajectory service writing the reference (if it runs)."""
-    # No service, or nothing running: either way nobody else writes the reference afterwards.
-    client.bus.get(client.keys.trajectory_cancel, payload=encode(TrajectoryCancel(source="impctl")),
-                   timeout_s=min(client.timeout_s, 1.0))
+    client.cancel_running()
 
 
 def _overlay(args: argparse.Namespace, kind: str, **fields) -> int:
