@@ -1,18 +1,35 @@
-# The image every service of deploy/compose.yaml runs in: the project installed on a pinned Python base.
-FROM python:3.11.11-slim-bookworm
+# The image every service of deploy/compose.yaml runs in: the project installed in a virtual environment on a
+# Python base. BASE_IMAGE is the pinned Python slim image by default; any Debian-like image with python3 and
+# its venv module works (the container test builds one locally with mmdebstrap: there is no registry there).
+ARG BASE_IMAGE=python:3.11.11-slim-bookworm
+FROM ${BASE_IMAGE}
 
 ENV PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     OPENBLAS_NUM_THREADS=1 \
     OMP_NUM_THREADS=1 \
-    MKL_NUM_THREADS=1
+    MKL_NUM_THREADS=1 \
+    VIRTUAL_ENV=/opt/venv \
+    PATH=/opt/venv/bin:$PATH
 
 WORKDIR /app
+# Where the package index is reached through a proxy with its own CA, pass the CA bundle as the build secret
+# pip_cert (`--secret id=pip_cert,src=/etc/ssl/certs/ca-certificates.crt`); without it pip uses the image's CAs.
+# The dependencies first, from pyproject.toml alone (and the build backend, as the project builds without isolation):
+# a change of the sources then rebuilds only the last layer.
 COPY pyproject.toml README.md LICENSE ./
+RUN --mount=type=secret,id=pip_cert \
+    if [ -s /run/secrets/pip_cert ]; then export PIP_CERT=/run/secrets/pip_cert; fi \
+    && python3 -m venv /opt/venv \
+    && python -c "import subprocess, sys, tomllib; deps = tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']; \
+sys.exit(subprocess.call([sys.executable, '-m', 'pip', 'install', '--no-cache-dir', 'setuptools>=68', *deps]))"
 COPY common ./common
 COPY services ./services
+COPY impedance_stack ./impedance_stack
 COPY deploy ./deploy
-RUN pip install --no-cache-dir . \
+RUN --mount=type=secret,id=pip_cert \
+    if [ -s /run/secrets/pip_cert ]; then export PIP_CERT=/run/secrets/pip_cert; fi \
+    && pip install --no-cache-dir --no-deps --no-build-isolation . \
     && useradd --uid 1000 --create-home stack \
     && mkdir -p /recordings && chown stack /recordings
 USER stack

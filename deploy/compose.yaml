@@ -14,6 +14,7 @@
 #   IMP_NS, IMP_NAME    key namespace and robot name (default lab, iiwa)
 #   IMP_ENDPOINT    where services find the router (default tcp/router:7447)
 #   IMP_LISTEN      where the router listens (default tcp/0.0.0.0:7447)
+#   IMP_PORT        the host port (on 127.0.0.1) the router's port is published on (default 7447)
 #   IMP_CONFIG_DIR  the robot configs (default /app/deploy/robots in the image)
 #   IMP_RECORDINGS  where recordings land (default /recordings, the volume below)
 #   IMP_PARTICIPANTS    lockstep clock participants besides the controller (default trajectory)
@@ -50,7 +51,7 @@ services:
     restart: unless-stopped
     command: ["python", "-m", "services.router", "--listen", "${IMP_LISTEN:-tcp/0.0.0.0:7447}"]
     ports:
-      - "127.0.0.1:7447:7447"
+      - "127.0.0.1:${IMP_PORT:-7447}:7447"
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "services.health", "--listen", "${IMP_LISTEN:-tcp/0.0.0.0:7447}"]

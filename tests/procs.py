@@ -21,6 +21,14 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def readme_zenoh_session(port: int) -> list[str]:
+    """The README's zenoh command-line session, line by line (comments dropped), against ``port``."""
+    text = (ROOT / "README.md").read_text()
+    block = text.split("<!-- zenoh-cli session", 1)[1].split("```sh\n", 1)[1].split("```", 1)[0]
+    return [line.replace("127.0.0.1:7447", f"127.0.0.1:{port}") for line in block.splitlines()
+            if line.strip() and not line.startswith("#")]
+
+
 class Stack:
     """A router and services as separate processes; ``stop`` ends exactly those it started."""
 

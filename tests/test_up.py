@@ -23,7 +23,7 @@ from common.codec import decode
 from common.config import BusConfig
 from common.keys import Keys
 from common.messages import ControllerStatus, JointTorqueCommand, RobotState
-from tests.procs import free_port
+from tests.procs import free_port, readme_zenoh_session
 
 ROOT = Path(__file__).resolve().parents[1]
 KEYS = Keys()
@@ -81,13 +81,6 @@ def _impctl(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
                           env=_env(), timeout=timeout)
 
 
-def _readme_zenoh_session(port: int) -> list[str]:
-    text = (ROOT / "README.md").read_text()
-    block = text.split("<!-- zenoh-cli session", 1)[1].split("```sh\n", 1)[1].split("```", 1)[0]
-    return [line.replace("127.0.0.1:7447", f"127.0.0.1:{port}") for line in block.splitlines()
-            if line.strip() and not line.startswith("#")]
-
-
 def _start_up(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, JsonLines]:
     """``impctl up`` in the foreground with JSON lines on stdout, its state in ``tmp_path``."""
     up = subprocess.Popen([sys.executable, "-m", "services.impctl", "up", *args, "--state-dir", str(tmp_path / "state"),
@@ -131,8 +124,8 @@ def test_up_as_in_the_readme_zenoh_cli_goal_restart_and_ctrl_c(tmp_path):
 
         # The README's zenoh command-line session, run as written (only the port differs).
         outputs = {}
-        for line in _readme_zenoh_session(port):
-            result = subprocess.run(["bash", "-c", f'{_readme_zenoh_session(port)[0]}; {line}'] if not line.startswith("Z=")
+        for line in readme_zenoh_session(port):
+            result = subprocess.run(["bash", "-c", f'{readme_zenoh_session(port)[0]}; {line}'] if not line.startswith("Z=")
                                     else ["true"], capture_output=True, text=True, timeout=30, env=_env())
             assert result.returncode in (0, 124), (line, result.stderr[-500:])
             outputs[line] = result.stdout
