@@ -5,6 +5,8 @@ refusals."""
 from __future__ import annotations
 
 import json
+import re
+import subprocess
 
 import imageio_ffmpeg
 import matplotlib.image
@@ -39,11 +41,16 @@ def session(tmp_path_factory):
 
 
 def _decode(path) -> tuple[dict, list[np.ndarray]]:
-    reader = imageio_ffmpeg.read_frames(str(path))
-    meta = next(reader)
-    width, height = meta["size"]
-    frames = [np.frombuffer(f, dtype=np.uint8).reshape(height, width, 3) for f in reader]
-    return meta, frames
+    """Codec, size, rate and every frame (RGB) of a video, decoded by the ffmpeg of imageio-ffmpeg."""
+    result = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", str(path), "-f", "rawvideo",
+                             "-pix_fmt", "rgb24", "-"], capture_output=True, timeout=60, check=True)
+    info = re.search(r"Video: (\w+).*?, (\d+)x(\d+)[ ,].*?, ([\d.]+) fps", result.stderr.decode())
+    assert info, result.stderr.decode()[-1000:]
+    width, height = int(info.group(2)), int(info.group(3))
+    raw = np.frombuffer(result.stdout, dtype=np.uint8)
+    assert raw.size % (width * height * 3) == 0
+    meta = {"codec": info.group(1), "size": (width, height), "fps": float(info.group(4))}
+    return meta, list(raw.reshape(-1, height, width, 3))
 
 
 def _arm_pixels(image: np.ndarray) -> np.ndarray:
@@ -120,6 +127,7 @@ def test_render_refusals_are_one_line(session, tmp_path, capsys):
         (["render", str(session), "--start", "9"], "no robot state in the time window 9..end s"),
         (["render", str(session), "--camera", "nosuch", "-o", str(tmp_path / "y.mp4")], "the scene has no such camera"),
         (["render", str(session), "--camera", "1,2", "-o", str(tmp_path / "y.mp4")], "AZIMUTH,ELEVATION,DISTANCE"),
+        (["render", str(session), "-o", str(tmp_path / "no" / "z.mp4")], "cannot write there: no folder"),
     ]
     for argv, text in cases:
         assert cli.main(argv) == 1, argv

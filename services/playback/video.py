@@ -47,7 +47,6 @@ class VideoOptions:
     strip_frames: int = 6
     quality: int = 7
     """ffmpeg quality, 0 (worst) to 10 (best)."""
-    warnings: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -186,6 +185,9 @@ def render_video(recording: Recording, out: str | Path, options: VideoOptions | 
     ``progress_stream`` when given."""
     o = options or VideoOptions()
     out = Path(out)
+    for path in (out, o.strip):
+        if path is not None and not Path(path).parent.is_dir():
+            raise RecordingError(f"{path}: cannot write there: no folder {Path(path).parent}")
     if not (o.fps > 0 and np.isfinite(o.fps) and o.fps <= 240):
         raise ValueError(f"--fps {o.fps:g}: must be > 0 and at most 240")
     if channel_of(recording, STATE_KEY) is None:
@@ -198,7 +200,7 @@ def render_video(recording: Recording, out: str | Path, options: VideoOptions | 
     if q is None:
         raise RecordingError(f"{recording.path}: its robot states carry no joint positions (q_rad)")
     times, picks = frame_indices(states.t_s, o.fps, o.start_s, o.end_s)
-    warnings = list(o.warnings)
+    warnings: list[str] = []
     model, _ = scene_model(recording, warnings)
     frames = _Renderer(model, o.width, o.height, o.camera)
     progress = Progress(len(times), progress_stream)
@@ -216,6 +218,7 @@ def render_video(recording: Recording, out: str | Path, options: VideoOptions | 
     except OSError as exc:
         frames.close()
         raise RecordingError(f"{out}: cannot write the video: {exc}") from None
+    finished = False
     try:
         for k, i in enumerate(picks.tolist()):
             image = frames.render(q[i])
@@ -223,11 +226,20 @@ def render_video(recording: Recording, out: str | Path, options: VideoOptions | 
             if k in strip_at:
                 keyframes.append((float(times[k]), image.copy()))
             progress(k + 1)
+        finished = True
     except (OSError, RuntimeError) as exc:
-        raise RecordingError(f"{out}: writing the video failed: {exc}") from None
+        raise RecordingError(f"{out}: cannot write the video: {' '.join(str(exc).split())[:300]}") from None
     finally:
         frames.close()
-        writer.close()
+        try:
+            writer.close()
+        except (OSError, RuntimeError) as exc:
+            if finished:
+                finished = False
+                raise RecordingError(f"{out}: cannot write the video: {' '.join(str(exc).split())[:300]}") from None
+        finally:
+            if not finished:
+                out.unlink(missing_ok=True)  # no half-written video is left behind
     strip = write_strip(keyframes, o.strip, recording.path.name) if o.strip is not None else None
     return VideoResult(out, len(times), o.width, o.height, o.fps, float(times[-1] - times[0]),
                        time.monotonic() - started, strip, warnings)
