@@ -12,6 +12,11 @@ ENV PYTHONUNBUFFERED=1 \
     VIRTUAL_ENV=/opt/venv \
     PATH=/opt/venv/bin:$PATH
 
+# Pinocchio's wheels need the OpenMP runtime, which slim and minimal Debian images leave out.
+RUN if ! ldconfig -p | grep -q libgomp.so.1; then \
+        apt-get update && apt-get install -y --no-install-recommends libgomp1 && rm -rf /var/lib/apt/lists/*; \
+    fi
+
 WORKDIR /app
 # Where the package index is reached through a proxy with its own CA, pass the CA bundle as the build secret
 # pip_cert (`--secret id=pip_cert,src=/etc/ssl/certs/ca-certificates.crt`); without it pip uses the image's CAs.

@@ -14,6 +14,9 @@
 #   IMP_NS, IMP_NAME    key namespace and robot name (default lab, iiwa)
 #   IMP_ENDPOINT    where services find the router (default tcp/router:7447)
 #   IMP_LISTEN      where the router listens (default tcp/0.0.0.0:7447)
+#   IMP_BUS_MODE    zenoh mode of the services: client (default: every container has its own loopback, so
+#                   peers could not reach each other directly; all traffic goes through the router) or peer
+#                   (`impctl up` sets peer: local processes then talk directly over loopback)
 #   IMP_PORT        the host port (on 127.0.0.1) the router's port is published on (default 7447)
 #   IMP_CONFIG_DIR  the robot configs (default /app/deploy/robots in the image)
 #   IMP_RECORDINGS  where recordings land (default /recordings, the volume below)
@@ -60,7 +63,7 @@ services:
     <<: *service
     command: ["python", "-m", "services.recorder", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
-              "--out", "${IMP_RECORDINGS:-/recordings}"]
+              "--out", "${IMP_RECORDINGS:-/recordings}", "--bus-mode", "${IMP_BUS_MODE:-client}"]
     volumes:
       - ../recordings:/recordings
     depends_on:
@@ -77,7 +80,8 @@ services:
     command: ["python", "-m", "services.fri_mock", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
               "--set", "fri_mock.gateway_address=${IMP_FRI_GATEWAY:-gateway}", "--set", "fri_mock.gateway_port=${IMP_FRI_PORT:-30200}",
-              "--set", "fri_mock.bind_address=${IMP_FRI_BIND:-0.0.0.0}"]
+              "--set", "fri_mock.bind_address=${IMP_FRI_BIND:-0.0.0.0}",
+              "--set", "bus.mode=${IMP_BUS_MODE:-client}"]
     depends_on:
       router:
         condition: service_healthy
@@ -92,7 +96,8 @@ services:
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
               "--mode", "${IMP_MODE:-config}", "--lockstep-participants", "${IMP_PARTICIPANTS:-trajectory}",
               "--set", "fri.port=${IMP_FRI_PORT:-30200}", "--set", "fri.bind_address=${IMP_FRI_BIND:-0.0.0.0}",
-              "--set", "fri.controller_address=${IMP_FRI_ADDRESS:-}"]
+              "--set", "fri.controller_address=${IMP_FRI_ADDRESS:-}",
+              "--set", "bus.mode=${IMP_BUS_MODE:-client}"]
     # The FRI backend answers the robot controller on UDP 30200 (host network for a real robot).
     ports:
       - "30200:30200/udp"
@@ -110,7 +115,8 @@ services:
     <<: *service
     command: ["python", "-m", "services.controller", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
-              "--mode", "${IMP_MODE:-config}"]
+              "--mode", "${IMP_MODE:-config}",
+              "--set", "bus.mode=${IMP_BUS_MODE:-client}"]
     depends_on:
       gateway:
         condition: service_healthy
@@ -123,7 +129,8 @@ services:
     <<: *service
     command: ["python", "-m", "services.trajectory", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
-              "--mode", "${IMP_MODE:-config}", "--lockstep-participants", "${IMP_PARTICIPANTS:-trajectory}"]
+              "--mode", "${IMP_MODE:-config}", "--lockstep-participants", "${IMP_PARTICIPANTS:-trajectory}",
+              "--set", "bus.mode=${IMP_BUS_MODE:-client}"]
     depends_on:
       controller:
         condition: service_healthy
@@ -136,7 +143,8 @@ services:
     <<: *service
     command: ["python", "-m", "services.ft_estimator", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
-              "--mode", "${IMP_MODE:-config}"]
+              "--mode", "${IMP_MODE:-config}",
+              "--set", "bus.mode=${IMP_BUS_MODE:-client}"]
     depends_on:
       gateway:
         condition: service_healthy

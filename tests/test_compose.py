@@ -70,6 +70,8 @@ def test_defaults_are_the_container_deployment_and_variables_override_them():
 def test_dockerfile_is_pinned_and_copies_what_exists():
     text = (ROOT / "deploy" / "Dockerfile").read_text()
     base = re.search(r"^FROM\s+(\S+)", text, re.M)[1]
+    if base == "${BASE_IMAGE}":  # a build argument whose default is the pinned image
+        base = re.search(r"^ARG\s+BASE_IMAGE=(\S+)", text, re.M)[1]
     assert re.fullmatch(r"python:\d+\.\d+\.\d+-slim-\w+(@sha256:[0-9a-f]{64})?", base), base
     for source in re.findall(r"^COPY\s+(.+?)\s+\S+$", text, re.M):
         for item in source.split():

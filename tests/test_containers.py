@@ -93,7 +93,16 @@ def _wait_healthy(env: dict[str, str], project: str, timeout_s: float) -> dict[s
         if all(state.get(s) == "healthy" for s in SERVICES):
             return state
         time.sleep(1.0)
-    raise AssertionError(f"not healthy within {timeout_s} s: {state}")
+    logs = {s: subprocess.run(["podman", "logs", "--tail", "4", f"{project}_{s}_1"], env=env, capture_output=True,
+                              text=True, timeout=60).stderr[-600:] for s in SERVICES if state.get(s) != "healthy"}
+    raise AssertionError(f"not healthy within {timeout_s} s: {state}; last output: {logs}")
+
+
+def _remove_project(env: dict[str, str], project: str) -> None:
+    """Whatever ``down`` left of the test's project: its containers (dependents first) and its network."""
+    for service in ("fri_mock", *reversed(SERVICES)):
+        subprocess.run(["podman", "rm", "-f", "-t", "5", f"{project}_{service}_1"], env=env, capture_output=True, timeout=120)
+    subprocess.run(["podman", "network", "rm", "-f", f"{project}_default"], env=env, capture_output=True, timeout=120)
 
 
 @pytest.mark.slow
@@ -161,6 +170,7 @@ def test_compose_file_runs_in_podman_with_the_readme_session_and_a_recording(tmp
         print("container timings [s] (busy shared machine):", {k: round(v, 1) for k, v in timings.items()})
     finally:
         subprocess.run([*compose, "down"], env=compose_env, cwd=ROOT, capture_output=True, timeout=300)
+        _remove_project(compose_env, project)
         recordings.chmod(mode & 0o7777)
         for path in set(recordings.glob("*.mcap")) - before:
             path.unlink()

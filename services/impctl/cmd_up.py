@@ -72,6 +72,7 @@ def interpolation_env(args: argparse.Namespace) -> dict[str, str]:
     # fri-mock and the gateway on this machine talk over loopback; a real robot reaches the gateway from outside.
     env["IMP_FRI_BIND"] = "0.0.0.0" if args.robot == "fri" else "127.0.0.1"
     env["IMP_FRI_GATEWAY"] = "127.0.0.1"
+    env["IMP_BUS_MODE"] = "peer"  # local processes share one loopback: peers talk directly
     return env
 
 
