@@ -224,14 +224,6 @@ def _selected(pattern_list: list[str] | None, key: str) -> bool:
     return pattern_list is None or any(glob_match(p, key) for p in pattern_list)
 
 
-def _group_ready(group: str, series: dict[str, Series]) -> bool:
-    """Whether the file holds what the group draws (e.g. ``error`` needs a controller status)."""
-    need = {"pose": [STATE_KEY, "controller/status"], "error": ["controller/status"],
-            "forces": ["controller/status", "ft/wrench", "sim/truth"], "gains": ["controller/status"],
-            "joints": [STATE_KEY]}[group]
-    return any(k in series for k in need)
-
-
 def write_session_plots(recording: Recording, out: str | Path, options: PlotOptions | None = None) -> dict[str, Path]:
     """Write one PNG per group that has data; returns ``{group: path}`` (RecordingError when nothing to draw)."""
     o = options or PlotOptions()
@@ -249,8 +241,8 @@ def write_session_plots(recording: Recording, out: str | Path, options: PlotOpti
     others = [] if o.keys is None else [k for k in in_file if _selected(o.keys, k) and k not in grouped and k != EVENTS_KEY]
     series = load_series(recording, [*wanted, *others, EVENTS_KEY], o.start_s, o.end_s)
     events = series.pop(EVENTS_KEY, None)
-    groups = [g for g in (o.groups or GROUPS) if (g == "other" and any(k in series for k in others))
-              or (g != "other" and _group_ready(g, {k: v for k, v in series.items() if k in GROUP_KEYS[g]}))]
+    shown = {**GROUP_KEYS, "other": tuple(others)}  # a group is drawn when the window holds any of its keys
+    groups = [g for g in (o.groups or GROUPS) if any(k in series for k in shown[g])]
     if not groups:
         window = "" if o.start_s is None and o.end_s is None else (
             f" in the window {o.start_s or 0:g}..{'end' if o.end_s is None else f'{o.end_s:g}'} s of robot time")
