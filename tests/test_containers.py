@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pytest
 
+import impedance_stack as imp
 from services.playback.series import load_series
 from services.playback.source import open_recording
 from tests.procs import ROOT, free_port, readme_zenoh_session
@@ -124,6 +125,7 @@ def test_compose_file_runs_in_podman_with_the_readme_session_and_a_recording(tmp
         build += ["--secret", f"id=pip_cert,src={CA_BUNDLE}"]
     _run([*build, "."], env, 1500)
     timings["image build"] = time.monotonic() - t
+    print(f"container timings [s] (busy shared machine): {timings}", flush=True)
 
     port = free_port()
     project = f"imptest{uuid.uuid4().hex[:8]}"
@@ -133,6 +135,7 @@ def test_compose_file_runs_in_podman_with_the_readme_session_and_a_recording(tmp
     mode = recordings.stat().st_mode
     compose_env = {**env, "IMP_TAG": TAG, "IMP_PORT": str(port), "IMP_MODE": "lockstep"}
     compose = [_podman_compose(), "-p", project, "-f", "deploy/compose.yaml"]
+    down = False
     try:
         recordings.chmod(0o1777)  # the services run as uid 1000 in the image; the bind mount is the host's folder
         t = time.monotonic()
@@ -152,13 +155,14 @@ def test_compose_file_runs_in_podman_with_the_readme_session_and_a_recording(tmp
             outputs[line] = result.stdout
         config = next(v for k, v in outputs.items() if "get -s lab/iiwa/controller/config" in k)
         assert json.loads(config.strip().splitlines()[-1])["stiffness_translational_n_m"] == [800.0] * 3
-        state = next(v for k, v in outputs.items() if "subscribe -k lab/iiwa/robot/state" in k)
-        assert len(json.loads(state.strip().splitlines()[0])["q_rad"]) == 7
+        with imp.connect(f"tcp/127.0.0.1:{port}", timeout_s=30.0) as robot:  # the published port, from the host
+            assert len(robot.state().q_rad) == 7
         status = next(v for k, v in outputs.items() if "get -s lab/iiwa/trajectory/status" in k)
         assert json.loads(status.strip().splitlines()[-1])["last_goal_id"] == "cli"
 
         t = time.monotonic()
         _run([*compose, "down"], compose_env, 300)
+        down = True
         timings["down"] = time.monotonic() - t
         new = sorted(set(recordings.glob("*.mcap")) - before)
         assert new, f"no new recording in {recordings}"
@@ -169,7 +173,8 @@ def test_compose_file_runs_in_podman_with_the_readme_session_and_a_recording(tmp
         assert any(m.get("stiffness_translational_n_m") == [800, 800, 800] for m in sent)
         print("container timings [s] (busy shared machine):", {k: round(v, 1) for k, v in timings.items()})
     finally:
-        subprocess.run([*compose, "down"], env=compose_env, cwd=ROOT, capture_output=True, timeout=300)
+        if not down:
+            subprocess.run([*compose, "down"], env=compose_env, cwd=ROOT, capture_output=True, timeout=300)
         _remove_project(compose_env, project)
         recordings.chmod(mode & 0o7777)
         for path in set(recordings.glob("*.mcap")) - before:

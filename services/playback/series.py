@@ -64,7 +64,8 @@ def load_series(recording: Recording, keys: list[str], start_s: float | None = N
     """The series of every key in ``keys`` the file holds (keys it lacks are left out), inside the window.
 
     A message without a stamp (``stamp_ns`` 0, as events are sent) but with a ``seq`` gets the robot time of
-    the robot state of that seq, so an event shows where it happened."""
+    the robot state of that seq, so an event shows where it happened; one with neither (a put from the zenoh
+    command line) gets the robot time of the states that arrived around it."""
     check_window(start_s, end_s)
     channels = {key: c for key in dict.fromkeys([*keys, STATE_KEY]) if (c := channel_of(recording, key)) is not None}
     if not channels:
@@ -72,16 +73,19 @@ def load_series(recording: Recording, keys: list[str], start_s: float | None = N
     recording.check_schemas([c.relative_key for c in channels.values()])
     by_id = {c.id: key for key, c in channels.items()}
     payloads: dict[str, list[bytes]] = {key: [] for key in channels}
-    for channel_id, _, _, data in recording.raw_messages(by_id):
+    log_ns: dict[str, list[int]] = {key: [] for key in channels}
+    for channel_id, log_time, _, data in recording.raw_messages(by_id):
         payloads[by_id[channel_id]].append(data)
+        log_ns[by_id[channel_id]].append(log_time)
     flat = {key: flatten(p) for key, p in payloads.items()}
     stamps = {key: _column(c, "stamp_ns") for key, c in flat.items()}
     seqs = {key: _column(c, "seq") for key, c in flat.items()}
-    state_seq = state_stamp = None
+    state_seq = state_stamp = state_log = None
     if STATE_KEY in flat:
         good = np.isfinite(stamps[STATE_KEY]) & np.isfinite(seqs[STATE_KEY])
         order = np.argsort(seqs[STATE_KEY][good], kind="stable")
         state_seq, state_stamp = seqs[STATE_KEY][good][order], stamps[STATE_KEY][good][order]
+        state_log = np.asarray(log_ns[STATE_KEY], dtype=np.float64)[good][order]
     if state_stamp is not None and len(state_stamp):
         origin = float(state_stamp[0])
     else:
@@ -96,6 +100,10 @@ def load_series(recording: Recording, keys: list[str], start_s: float | None = N
         if state_seq is not None and len(state_seq):
             unstamped = ~(stamp > 0) & np.isfinite(seq) & (seq >= state_seq[0]) & (seq <= state_seq[-1])
             stamp[unstamped] = np.interp(seq[unstamped], state_seq, state_stamp)
+            # No header at all (a put from the zenoh command line): its arrival time, mapped onto the robot clock.
+            bare = ~np.isfinite(seq) & ~(stamp > 0)
+            if np.any(bare) and np.all(np.diff(state_log) >= 0):
+                stamp[bare] = np.interp(np.asarray(log_ns[key], dtype=np.float64)[bare], state_log, state_stamp)
         since_ns = stamp - origin  # whole nanoseconds, exact in float64: the window compares them, not seconds
         t = since_ns * 1e-9
         keep = np.isfinite(t)
