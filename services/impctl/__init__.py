@@ -4,6 +4,7 @@ Reads status, sets stiffness, damping, nullspace, reference and wrench on a runn
 perturbs the simulated robot, follows events, and launches a local simulation (``impctl sim``).
 
 Modules: ``cli`` (argument parsing and the commands), ``build`` (pure: arguments to messages),
-``client`` (the zenoh side: confirming gets, sampling keys), ``render`` (human-readable output),
+``client`` (the zenoh side, built on the ``impedance_stack`` client, plus ``status``), ``render``
+(human-readable output), ``cmd_plot`` (``plot`` and ``render`` of a recording),
 ``launcher`` (the ``sim`` launcher of separate service processes), ``errors`` (``CliError``).
 """
