@@ -11,12 +11,15 @@ import msgspec
 import numpy as np
 import pytest
 
+from common.codec import encode
 from common.config import StackConfig
+from common.messages import Pose, RobotState
 from services.impctl import cli
 from services.playback.series import load_series
 from services.playback.session_plot import output_paths
 from services.playback.source import open_recording
 from services.recorder.composed import record_composed_session
+from services.recorder.writer import RecordingFile
 from services.scenario.core import load_script
 
 SCRIPT = """
@@ -110,3 +113,24 @@ def test_bad_input_is_one_line_and_exit_1(session, tmp_path, capsys):
         assert cli.main(argv) == 1, argv
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and text in err and "Traceback" not in err, (argv, err)
+
+
+def test_a_message_without_header_is_placed_by_its_arrival_among_the_states(tmp_path):
+    """A put from the zenoh command line has neither stamp nor seq: its log time, between two states'."""
+    pose = Pose([0.5, 0.0, 0.4], [1.0, 0.0, 0.0, 0.0])
+    zeros = [0.0] * 7
+    path = tmp_path / "bare.mcap"
+    file = RecordingFile(path, {"prefix": "lab/iiwa"}, chunk_size=4096, compression="zstd")
+    state = file.channel("lab/iiwa/robot/state", "put", "robot/state")
+    config = file.channel("lab/iiwa/controller/config", "put", "controller/config")
+    t0 = 1_000_000_000_000
+    for k, log_ns in enumerate((t0, t0 + 10_000_000)):  # states 1 ms of robot time apart, 10 ms apart on arrival
+        message = RobotState(seq=k, stamp_ns=5_000_000 + k * 1_000_000, source="gateway", q_rad=zeros, dq_rad_s=zeros,
+                             tau_measured_nm=zeros, tau_commanded_nm=zeros, tau_external_nm=zeros,
+                             pose_flange_base=pose, pose_tool_base=pose)
+        file.add(state, log_ns, message.stamp_ns, encode(message))
+    file.add(config, t0 + 7_500_000, 0, b'{"stiffness_translational_n_m": [800, 800, 800]}')
+    file.finish({})
+    with open_recording(path) as recording:
+        series = load_series(recording, ["controller/config"])
+    assert series["controller/config"].t_s.tolist() == [pytest.approx(0.75e-3)]
