@@ -18,6 +18,10 @@
 #   IMP_NS, IMP_NAME    key namespace and robot name (default lab, iiwa)
 #   IMP_ENDPOINT    where services find the router (default tcp/router:7447)
 #   IMP_LISTEN      where the router listens (default tcp/0.0.0.0:7447)
+#   IMP_BUS_MODE    zenoh mode of the services: client (default: every container has its own loopback, so
+#                   peers could not reach each other directly; all traffic goes through the router) or peer
+#                   (`impctl up` sets peer: local processes then talk directly over loopback)
+#   IMP_PORT        the host port (on 127.0.0.1) the router's port is published on (default 7447)
 #   IMP_CONFIG_DIR  the robot configs (default /app/deploy/robots in the image)
 #   IMP_RECORDINGS  where recordings land (default /recordings, the volume below)
 #   IMP_PARTICIPANTS    lockstep clock participants besides the controller (default trajectory)
@@ -54,7 +58,7 @@ services:
     restart: unless-stopped
     command: ["python", "-m", "services.router", "--listen", "${IMP_LISTEN:-tcp/0.0.0.0:7447}"]
     ports:
-      - "127.0.0.1:7447:7447"
+      - "127.0.0.1:${IMP_PORT:-7447}:7447"
     healthcheck:
       <<: *health
       test: ["CMD", "python", "-m", "services.health", "--listen", "${IMP_LISTEN:-tcp/0.0.0.0:7447}"]
@@ -63,7 +67,7 @@ services:
     <<: *service
     command: ["python", "-m", "services.recorder", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
-              "--out", "${IMP_RECORDINGS:-/recordings}"]
+              "--out", "${IMP_RECORDINGS:-/recordings}", "--bus-mode", "${IMP_BUS_MODE:-client}"]
     volumes:
       - ../recordings:/recordings
     depends_on:
@@ -80,7 +84,8 @@ services:
     command: ["python", "-m", "services.fri_mock", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
               "--set", "fri_mock.gateway_address=${IMP_FRI_GATEWAY:-gateway}", "--set", "fri_mock.gateway_port=${IMP_FRI_PORT:-30200}",
-              "--set", "fri_mock.bind_address=${IMP_FRI_BIND:-0.0.0.0}"]
+              "--set", "fri_mock.bind_address=${IMP_FRI_BIND:-0.0.0.0}",
+              "--set", "bus.mode=${IMP_BUS_MODE:-client}"]
     depends_on:
       router:
         condition: service_healthy
@@ -96,7 +101,8 @@ services:
               "--mode", "${IMP_MODE:-config}", "--lockstep-participants", "${IMP_PARTICIPANTS:-trajectory}",
               "--layout", "${IMP_LAYOUT:-composed}",
               "--set", "fri.port=${IMP_FRI_PORT:-30200}", "--set", "fri.bind_address=${IMP_FRI_BIND:-0.0.0.0}",
-              "--set", "fri.controller_address=${IMP_FRI_ADDRESS:-}"]
+              "--set", "fri.controller_address=${IMP_FRI_ADDRESS:-}",
+              "--set", "bus.mode=${IMP_BUS_MODE:-client}"]
     # The FRI backend answers the robot controller on UDP 30200 (host network for a real robot).
     ports:
       - "30200:30200/udp"
@@ -115,7 +121,8 @@ services:
     profiles: ["split"]  # in the composed layout the gateway service runs it
     command: ["python", "-m", "services.controller", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
-              "--mode", "${IMP_MODE:-config}"]
+              "--mode", "${IMP_MODE:-config}",
+              "--set", "bus.mode=${IMP_BUS_MODE:-client}"]
     depends_on:
       gateway:
         condition: service_healthy
@@ -129,7 +136,8 @@ services:
     profiles: ["split"]  # in the composed layout the gateway service runs it
     command: ["python", "-m", "services.trajectory", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
-              "--mode", "${IMP_MODE:-config}", "--lockstep-participants", "${IMP_PARTICIPANTS:-trajectory}"]
+              "--mode", "${IMP_MODE:-config}", "--lockstep-participants", "${IMP_PARTICIPANTS:-trajectory}",
+              "--set", "bus.mode=${IMP_BUS_MODE:-client}"]
     depends_on:
       controller:
         condition: service_healthy
@@ -143,7 +151,8 @@ services:
     profiles: ["split"]  # in the composed layout the gateway service runs it
     command: ["python", "-m", "services.ft_estimator", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
-              "--mode", "${IMP_MODE:-config}"]
+              "--mode", "${IMP_MODE:-config}",
+              "--set", "bus.mode=${IMP_BUS_MODE:-client}"]
     depends_on:
       gateway:
         condition: service_healthy
@@ -160,7 +169,8 @@ services:
     <<: *service
     command: ["python", "-m", "services.foxglove", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
-              "--host", "${IMP_FOXGLOVE_HOST:-0.0.0.0}", "--port", "${IMP_FOXGLOVE_PORT:-8765}"]
+              "--host", "${IMP_FOXGLOVE_HOST:-0.0.0.0}", "--port", "${IMP_FOXGLOVE_PORT:-8765}",
+              "--set", "bus.mode=${IMP_BUS_MODE:-client}"]
     ports:
       - "127.0.0.1:${IMP_FOXGLOVE_PORT:-8765}:${IMP_FOXGLOVE_PORT:-8765}"
     depends_on:

@@ -102,6 +102,7 @@ def interpolation_env(args: argparse.Namespace) -> dict[str, str]:
     env["IMP_FRI_GATEWAY"] = "127.0.0.1"
     env["IMP_FOXGLOVE_HOST"] = "127.0.0.1"
     env["IMP_FOXGLOVE_PORT"] = str(getattr(args, "foxglove_port", 8765))
+    env["IMP_BUS_MODE"] = "peer"  # local processes share one loopback: peers talk directly
     return env
 
 
