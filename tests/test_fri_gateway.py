@@ -45,12 +45,13 @@ def monitoring(counter: int, session: int, q=None, *, ipo=None, mode: int = pb.C
         m.ipo_data.joint_position.value.extend(ipo or Q0)
     m.ipo_data.command_mode = mode
     m.ipo_data.overlay_type = 1
-    return m.SerializeToString()
+    data = m.SerializeToString()
+    return wire.frame(data) if f.framed else data
 
 
-def reply_of(data: bytes | None) -> pb.CommandMessage:
+def reply_of(data: bytes | None, version: str = "1.15") -> pb.CommandMessage:
     assert data is not None
-    return wire.decode_command(data)
+    return wire.decode_command(data, f=wire.features(version))
 
 
 class Driver:
@@ -372,15 +373,32 @@ def test_a_command_for_a_future_step_is_refused():
 def test_every_version_is_answered_with_that_versions_fields(version):
     d = Driver(version=version, start_guard_s=0.0, torque_ramp_s=0.0)
     out, state = d.step(MON_WAIT, version=version)
-    r = reply_of(out)
+    r = reply_of(out, version)
     assert r.command_data.HasField("joint_position") == wire.features(version).commanded_joint_position
     for _ in range(2):
         d.step(CMD_WAIT, version=version, command=1.0)
     out, state = d.step(CMD_ACTIVE, version=version, command=1.0)
     out, state = d.step(CMD_ACTIVE, version=version, command=1.0)
-    r = reply_of(out)
+    r = reply_of(out, version)
     assert list(r.command_data.joint_torque.value) == [1.0] * 7 and len(r.command_data.joint_position.value) == 7
     assert state.fri.version == version
+    assert len(out) == len(r.SerializeToString()) + (8 if version == "2.7" else 0)
+
+
+def test_a_2_7_gateway_answers_framed_and_rejects_bare_or_damaged_frames():
+    d = Driver(version="2.7")
+    out, _ = d.step(MON_WAIT, version="2.7")
+    assert out[:4] == (len(out) - 8).to_bytes(4, "little") and reply_of(out, "2.7").header.sequence_counter == 0
+    bare = monitoring(d.counter + 1, MON_WAIT, version="2.5")  # what the project sent for 2.7 before
+    damaged = bytearray(monitoring(d.counter + 2, MON_WAIT, version="2.7"))
+    damaged[-1] ^= 0x40
+    short = monitoring(d.counter + 3, MON_WAIT, version="2.7")[:-1]
+    for data, reason in ((bare, "frame says the message is"), (bytes(damaged), "CRC-32"), (short, "frame says")):
+        assert d.core.on_datagram(data, d.t_ns) is None
+        events = d.core.drain_events()
+        assert [e.code for e in events] == ["fri_rejected"] and reason in events[0].message, events
+        d.t_ns += 10_000_000_000  # past the repeat interval of the rejection event
+    assert d.core.rejected == 3 and d.core.state().fri.client_sequence_counter == 1  # nothing answered or counted
 
 
 def test_fri_config_is_validated():

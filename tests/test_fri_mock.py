@@ -235,7 +235,9 @@ def test_fri_2_7_messages_carry_pose_redundancy_and_external_force():
     mock = MockController(cfg)
     mock.submit_perturbation(Perturbation(wrench=[0.0, 0.0, -5.0, 0.0, 0.0, 0.0]))
     mock.tick(0)
-    m = wire.decode_monitoring(mock.tick(2_000_000))
+    datagram = mock.tick(2_000_000)
+    m = wire.decode_monitoring(datagram, f=mock.features)
+    assert len(datagram) == len(m.SerializeToString()) + 8  # framed
     md = m.monitor_data
     assert not md.HasField("commanded_joint_position") and len(md.measured_cartesian_pose.values) == 7
     flange = mock.sim.state().pose_flange_base.position_m
@@ -245,3 +247,19 @@ def test_fri_2_7_messages_carry_pose_redundancy_and_external_force():
     # base-frame -5 N along z is +5 N along the tool's z, and the sign makes it -5.
     assert list(md.external_force.element) == pytest.approx([0.0, 0.0, -5.0, 0.0, 0.0, 0.0], abs=1e-3)
     assert len(mock.tick(4_000_000)) < wire.MAX_DATAGRAM_BYTES
+
+
+def test_a_2_7_session_runs_framed_both_ways_and_a_version_mismatch_is_refused_on_both_sides():
+    loop = Loop(config(fri_mock={"version": "2.7"}, fri={"version": "2.7"}), controller=False)
+    loop.until(lambda s: s.fri.session_state == "COMMANDING_ACTIVE")
+    assert loop.mock.invalid_total == 0 and loop.gw.rejected == 0
+    # A 2.5 gateway behind a 2.7 robot: every framed message is rejected, nothing answered, the session never opens.
+    mixed = Loop(config(fri_mock={"version": "2.7"}, fri={"version": "2.5"}), controller=False)
+    mixed.step(200)
+    assert mixed.gw.rejected == 200 and mixed.mock.invalid_total == 0 and mixed.mock.session == wire.MONITORING_WAIT
+    assert mixed.first("gateway", "fri_rejected")
+    # A 2.7 gateway behind a 2.5 robot: the other way round.
+    mixed = Loop(config(fri_mock={"version": "2.5"}, fri={"version": "2.7"}), controller=False)
+    mixed.step(200)
+    assert mixed.gw.rejected == 200 and mixed.mock.session == wire.MONITORING_WAIT
+    assert "frame says the message is" in mixed.first("gateway", "fri_rejected").message

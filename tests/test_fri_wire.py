@@ -64,6 +64,21 @@ def header(message_id: int, seq: int, reflected: int) -> bytes:
     return ld(1, u(1, message_id) + u(2, seq) + u(3, reflected))
 
 
+def crc32_bitwise(data: bytes) -> int:
+    """The standard CRC-32 (reflected polynomial 0xEDB88320, init and final xor 0xFFFFFFFF), bit by bit."""
+    crc = 0xFFFFFFFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ (0xEDB88320 if crc & 1 else 0)
+    return crc ^ 0xFFFFFFFF
+
+
+def framed(message: bytes) -> bytes:
+    """The 2.7 datagram: 4-byte little-endian length, the message, 4-byte little-endian CRC-32."""
+    return struct.pack("<I", len(message)) + message + struct.pack("<I", crc32_bitwise(message))
+
+
 Q = [0.1, -0.2, 0.3, -1.4, 0.5, 1.2, -0.7]
 TAU = [1.5, -2.5, 3.5, -4.5, 0.25, -0.125, 0.0625]
 WRENCH = [1.0, -2.0, 3.0, 0.1, -0.2, 0.3]
@@ -101,8 +116,12 @@ def test_header_only_command_is_the_10_bytes_the_wire_rules_give():
     m.header.message_id = COMMAND_MESSAGE_ID
     m.header.sequence_counter = 0
     m.header.reflected_sequence_counter = 0
-    assert wire.encode_command(m, wire.features("2.7")) == golden
+    assert wire.encode_command(m, wire.features("2.5")) == golden
     assert len(golden) == 10
+    # 2.7: the same message framed: length 10 (0a 00 00 00), the message, CRC-32 0x86d6bffb little-endian.
+    datagram = wire.encode_command(m, wire.features("2.7"))
+    assert datagram == bytes.fromhex("0a000000" "0a080881800d10001800" "fbbfd686") == framed(golden)
+    assert len(datagram) == 18
     assert pb.CommandMessage.FromString(golden).SerializeToString() == golden
     assert header(COMMAND_MESSAGE_ID, 0, 0) == golden  # the independent encoder agrees
 
@@ -141,11 +160,13 @@ def test_position_torque_and_wrench_command_is_195_bytes_with_the_wrench_packed(
     assert data[i + 4:i + 52] == struct.pack("<6d", *WRENCH)
 
 
-@pytest.mark.parametrize("version,size", [("1.15", 466), ("2.5", 476), ("2.7", 528)])
-def test_full_monitoring_messages_round_trip_byte_for_byte_at_the_fact_sheets_sizes(version, size):
+@pytest.mark.parametrize("version,size,wire_size", [("1.15", 466, 466), ("2.5", 476, 476), ("2.7", 528, 536)])
+def test_full_monitoring_messages_round_trip_byte_for_byte_at_the_fact_sheets_sizes(version, size, wire_size):
     golden = full_monitoring(version)
     assert len(golden) == size
-    m = wire.decode_monitoring(golden)
+    datagram = golden if version != "2.7" else framed(golden)
+    assert len(datagram) == wire_size
+    m = wire.decode_monitoring(datagram, f=wire.features(version))
     assert m.SerializeToString() == golden
     assert list(m.monitor_data.measured_joint_position.value) == Q
     assert list(m.robot_info.drive_state) == [2] * 7
@@ -158,7 +179,41 @@ def test_full_monitoring_messages_round_trip_byte_for_byte_at_the_fact_sheets_si
     # Building the same message field by field with protobuf gives the same bytes.
     again = pb.MonitoringMessage()
     again.CopyFrom(m)
-    assert wire.encode_monitoring(again, wire.features(version)) == golden
+    assert wire.encode_monitoring(again, wire.features(version)) == datagram
+
+
+def test_the_2_7_frame_is_checked_and_only_2_7_is_framed():
+    f25, f27 = wire.features("2.5"), wire.features("2.7")
+    message = full_monitoring("2.7")
+    good = framed(message)
+    assert wire.frame(message) == good and wire.unframe(good) == message
+    assert wire.decode_monitoring(good, f=f27).header.sequence_counter == 5
+    crc = good[-4:]
+    cases = {
+        message: "frame says the message is",  # a bare message to a 2.7 client: its first bytes read as a length
+        good[:-1]: "frame says the message is 528 B, but the datagram of 535 B holds 527 B",
+        good + b"\x00": "holds 529 B",
+        struct.pack("<I", 527) + message + crc: "frame says the message is 527 B",
+        good[:-4] + bytes([crc[0] ^ 0x01]) + crc[1:]: "CRC-32 .* does not match",
+        good[:4] + bytes([message[0] ^ 0x80]) + good[5:]: "CRC-32 .* does not match",  # a flipped message bit
+        good[:7]: "shorter than its 8 B of length and CRC-32",
+        framed(b""): "holds an empty message",
+        framed(header(COMMAND_MESSAGE_ID, 1, 1)): "is not 0x245142",
+    }
+    for data, reason in cases.items():
+        with pytest.raises(FriWireError, match=reason):
+            wire.decode_monitoring(data, f=f27)
+    with pytest.raises(FriWireError):  # a 2.7 datagram to a 2.5 client is not a message either
+        wire.decode_monitoring(good, f=f25)
+    assert [v for v in wire.VERSIONS if wire.features(v).framed] == ["2.7"]
+    # Commands: framed for 2.7 only, and the robot side checks the frame the same way.
+    command = header(COMMAND_MESSAGE_ID, 9, 8)
+    m = wire.decode_command(framed(command), f=f27)
+    assert wire.encode_command(m, f27) == framed(command) and wire.encode_command(m, f25) == command
+    with pytest.raises(FriWireError, match="CRC-32"):
+        wire.decode_command(framed(command)[:-1] + b"\x00", f=f27)
+    with pytest.raises(FriWireError, match="frame says"):
+        wire.decode_command(command, f=f27)
 
 
 def test_joint_values_are_unpacked_and_fixed_arrays_packed_in_our_output():
@@ -254,7 +309,8 @@ def test_command_messages_of_every_version_decode(version):
     if f.cartesian_pose:
         body += ld(6, text(1, "") + packed(2, [1.0, 2.0, 3.0, 1.0, 0.0, 0.0, 0.0])) + ld(7, u(1, 4) + f64(2, 0.5))
     data = header(COMMAND_MESSAGE_ID, 9, 8) + ld(2, body)
-    m = wire.decode_command(data)
+    datagram = framed(data) if f.framed else data
+    m = wire.decode_command(datagram, f=f)
     assert m.SerializeToString() == data
     assert list(m.command_data.joint_torque.value) == TAU
     assert len(m.command_data.write_io) == (1 if f.io else 0)
@@ -262,7 +318,7 @@ def test_command_messages_of_every_version_decode(version):
     if f.cartesian_pose:
         assert m.command_data.redundancy.strategy == pb.REDUNDANCY_NONE
     # And our checked encoder accepts it for that version.
-    assert wire.encode_command(m, f) == data
+    assert wire.encode_command(m, f) == datagram
 
 
 # -- what is wrong is named -----------------------------------------------------------------------------------
@@ -326,7 +382,7 @@ def test_outgoing_limits_are_enforced():
     with pytest.raises(FriWireError, match="cannot encode"):
         wire.encode_command(m, f15)
     mon = pb.MonitoringMessage()
-    mon.CopyFrom(wire.decode_monitoring(full_monitoring("2.7")))
+    mon.CopyFrom(wire.decode_monitoring(full_monitoring("2.7")))  # no version: a bare message
     with pytest.raises(FriWireError, match="external_force is not part of FRI 2.5"):
         wire.encode_monitoring(mon, wire.features("2.5"))
     with pytest.raises(ValueError, match="FRI version '3.0' is not supported"):

@@ -29,6 +29,8 @@ Enum values carry a prefix (``SESSION_``, ``QUALITY_``, ``SAFETY_``, ``OPERATION
 from __future__ import annotations
 
 import math
+import struct
+import zlib
 from dataclasses import dataclass
 
 from google.protobuf.message import DecodeError, EncodeError
@@ -41,6 +43,9 @@ COMMAND_MESSAGE_ID = 0x34001
 """``header.messageIdentifier`` of an LBR command message (client to robot)."""
 N_JOINTS = 7
 MAX_DATAGRAM_BYTES = 1500
+"""The SDK's receive buffers (both directions): a whole datagram, the 2.7 frame included, must fit."""
+FRAME_OVERHEAD_BYTES = 8
+"""What the 2.7 frame adds around a message: the 4-byte length before it and the 4-byte CRC-32 after it."""
 MAX_NAME_BYTES = 63
 MAX_IO_VALUES = 10
 MAX_TRANSFORMS = 5
@@ -84,6 +89,8 @@ class Features:
     """monitor #6 (2.7 only)."""
     end_of_message: bool
     """field #15 of both top-level messages (up to 2.5)."""
+    framed: bool
+    """Every datagram is length + message + CRC-32 (2.7); bare messages up to 2.5."""
 
 
 def features(version: str) -> Features:
@@ -99,6 +106,7 @@ def features(version: str) -> Features:
         cartesian_pose=major >= 2,
         external_force=(major, minor) >= (2, 7),
         end_of_message=(major, minor) <= (2, 5),
+        framed=(major, minor) >= (2, 7),
     )
 
 
@@ -106,14 +114,44 @@ class FriWireError(ValueError):
     """A datagram that is not a usable FRI message; the text says what is wrong with it."""
 
 
+# -- the 2.7 frame ----------------------------------------------------------------------------------------
+
+_U32 = struct.Struct("<I")
+
+
+def frame(message: bytes) -> bytes:
+    """The 2.7 datagram around ``message``: its length, the message, its CRC-32 (both little-endian uint32)."""
+    return _U32.pack(len(message)) + message + _U32.pack(zlib.crc32(message))
+
+
+def unframe(datagram: bytes) -> bytes:
+    """The message inside a 2.7 datagram; ``FriWireError`` when the length or the CRC-32 does not match."""
+    n = len(datagram)
+    if n < FRAME_OVERHEAD_BYTES:
+        raise FriWireError(f"FRI 2.7 frame of {n} B is shorter than its {FRAME_OVERHEAD_BYTES} B of length and CRC-32")
+    (length,) = _U32.unpack_from(datagram, 0)
+    if length != n - FRAME_OVERHEAD_BYTES:
+        raise FriWireError(f"FRI 2.7 frame says the message is {length} B, but the datagram of {n} B holds "
+                           f"{n - FRAME_OVERHEAD_BYTES} B (a bare message, or truncated)")
+    message = datagram[4:n - 4]
+    (crc,) = _U32.unpack_from(datagram, n - 4)
+    if crc != zlib.crc32(message):
+        raise FriWireError(f"FRI 2.7 frame CRC-32 0x{crc:08x} does not match the message's 0x{zlib.crc32(message):08x}")
+    return message
+
+
 # -- decoding -------------------------------------------------------------------------------------------
 
 
-def _parse(data: bytes, message, kind: str, expected_id: int):
+def _parse(data: bytes, message, kind: str, expected_id: int, f: Features | None):
     if not data:
         raise FriWireError("empty datagram")
     if len(data) > MAX_DATAGRAM_BYTES:
         raise FriWireError(f"datagram of {len(data)} B exceeds the FRI maximum of {MAX_DATAGRAM_BYTES} B")
+    if f is not None and f.framed:
+        data = unframe(data)
+        if not data:
+            raise FriWireError("FRI 2.7 frame holds an empty message")
     try:
         message.ParseFromString(data)
     except DecodeError as exc:
@@ -127,15 +165,17 @@ def _parse(data: bytes, message, kind: str, expected_id: int):
     return message
 
 
-def decode_monitoring(data: bytes, message: pb.MonitoringMessage | None = None) -> pb.MonitoringMessage:
-    """Parse a robot-to-client datagram; raise ``FriWireError`` for garbage, truncation, a missing required
-    field or a wrong message id. ``message`` is reused when given (parsing clears it first)."""
-    return _parse(data, message if message is not None else pb.MonitoringMessage(), "monitoring", MONITOR_MESSAGE_ID)
+def decode_monitoring(data: bytes, message: pb.MonitoringMessage | None = None,
+                      f: Features | None = None) -> pb.MonitoringMessage:
+    """Parse a robot-to-client datagram of version ``f`` (``None``: a bare message, as up to 2.5); raise
+    ``FriWireError`` for a bad 2.7 frame, garbage, truncation, a missing required field or a wrong message id.
+    ``message`` is reused when given (parsing clears it first)."""
+    return _parse(data, message if message is not None else pb.MonitoringMessage(), "monitoring", MONITOR_MESSAGE_ID, f)
 
 
-def decode_command(data: bytes, message: pb.CommandMessage | None = None) -> pb.CommandMessage:
+def decode_command(data: bytes, message: pb.CommandMessage | None = None, f: Features | None = None) -> pb.CommandMessage:
     """Parse a client-to-robot datagram with the same checks as ``decode_monitoring``."""
-    return _parse(data, message if message is not None else pb.CommandMessage(), "command", COMMAND_MESSAGE_ID)
+    return _parse(data, message if message is not None else pb.CommandMessage(), "command", COMMAND_MESSAGE_ID, f)
 
 
 def joint_values(vector: pb.JointVector, field: str) -> list[float]:
@@ -180,20 +220,23 @@ def _check_io(values, field: str, f: Features, errors: list[str]) -> None:
         _check_name(io.name, f"{field}[{i}].name", errors)
 
 
-def _serialize(message, errors: list[str]) -> bytes:
+def _serialize(message, errors: list[str], f: Features) -> bytes:
     if errors:
         raise FriWireError("; ".join(errors))
     try:
         data = message.SerializeToString()
     except EncodeError as exc:
         raise FriWireError(f"cannot encode: {exc}") from None
+    if f.framed:
+        data = frame(data)
     if len(data) > MAX_DATAGRAM_BYTES:
-        raise FriWireError(f"encoded message of {len(data)} B exceeds {MAX_DATAGRAM_BYTES} B")
+        raise FriWireError(f"encoded datagram of {len(data)} B exceeds {MAX_DATAGRAM_BYTES} B")
     return data
 
 
 def encode_command(message: pb.CommandMessage, f: Features) -> bytes:
-    """Serialize a command after checking the robot decoder's limits and the version's fields."""
+    """The datagram of a command (framed for 2.7), after checking the robot decoder's limits and the version's
+    fields."""
     errors: list[str] = []
     if message.header.message_id != COMMAND_MESSAGE_ID:
         errors.append(f"message id 0x{message.header.message_id:x} is not the command id 0x{COMMAND_MESSAGE_ID:x}")
@@ -216,11 +259,11 @@ def encode_command(message: pb.CommandMessage, f: Features) -> bytes:
             _check_frame(d.cartesian_pose, "command_data.cartesian_pose", f, errors)
     if message.HasField("end_of_message") and not f.end_of_message:
         errors.append(f"end_of_message is not part of FRI {f.version}")
-    return _serialize(message, errors)
+    return _serialize(message, errors, f)
 
 
 def encode_monitoring(message: pb.MonitoringMessage, f: Features) -> bytes:
-    """Serialize a monitoring message (fri-mock's side) with the same limit and version checks."""
+    """The datagram of a monitoring message (fri-mock's side) with the same limit, version and framing rules."""
     errors: list[str] = []
     if message.header.message_id != MONITOR_MESSAGE_ID:
         errors.append(f"message id 0x{message.header.message_id:x} is not the monitoring id 0x{MONITOR_MESSAGE_ID:x}")
@@ -249,4 +292,4 @@ def encode_monitoring(message: pb.MonitoringMessage, f: Features) -> bytes:
         _check_frame(t, f"requested_transformations[{i}]", f, errors, allow_empty=True)
     if message.HasField("end_of_message") and not f.end_of_message:
         errors.append(f"end_of_message is not part of FRI {f.version}")
-    return _serialize(message, errors)
+    return _serialize(message, errors, f)

@@ -221,7 +221,7 @@ class MockController:
         if self.session == IDLE:
             return  # a closed session expects nothing
         try:
-            msg = wire.decode_command(data, self._cmd)
+            msg = wire.decode_command(data, self._cmd, self.features)
         except FriWireError as exc:
             self._invalid(str(exc))
             return

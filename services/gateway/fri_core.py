@@ -252,7 +252,7 @@ class FriGatewayCore:
         self._replied = False
         self.accepted = False
         try:
-            msg = wire.decode_monitoring(data, self._msg)
+            msg = wire.decode_monitoring(data, self._msg, self.features)
             parsed = self._check(msg)
         except FriWireError as exc:
             self.rejected += 1
