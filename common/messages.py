@@ -262,6 +262,11 @@ TRAJECTORY_END_STATES: tuple[str, ...] = ("done", "cancelled", "rejected", "time
 """The states a goal ends in."""
 
 
+OverlayEnd = Literal["", "finished", "cancelled", "preempted", "replaced"]
+"""How an overlay ended: its path ran out (a spiral back in, a circle's turns) and it faded out by itself;
+a cancel faded it out; another source wrote the reference (dropped at once); a new overlay took its place."""
+
+
 class TrajectoryStatus(Message, kw_only=True):
     """On ``<ns>/<robot>/trajectory/status``: every step while a goal or overlay runs, then every 100th.
 
@@ -291,6 +296,10 @@ class TrajectoryStatus(Message, kw_only=True):
     last_goal_id: str = ""
     """The goal that ended last, and how (``done``, ``timeout``, ...): also in idle statuses."""
     last_goal_state: str = ""
+    last_overlay_id: str = ""
+    """The overlay that ended last (also in idle statuses), how it ended and how long it ran (robot time)."""
+    last_overlay_end: OverlayEnd = ""
+    last_overlay_duration_s: float = 0.0
 
 
 # -- force/torque estimator ----------------------------------------------------------------------

@@ -357,10 +357,24 @@ def test_sim_end_to_end():
         assert final["goal_id"] == "y5" and final["state"] == "done" and final["error_position_m"] < 0.01
         assert final["reference_base"]["position_m"][1] == pytest.approx(status["state"]["tcp"]["position_m"][1] + 0.05,
                                                                          abs=2e-3)
-        spiral = impctl("--json", "spiral", "--radius", "0.005", "--spacing", "0.002", "--id", "s1", env=env)
-        assert spiral.returncode == 0 and json.loads(spiral.stdout)["id"] == "s1", spiral.stderr
-        cancel = impctl("--json", "cancel", "--overlays-only", env=env)
-        assert cancel.returncode == 0 and json.loads(cancel.stdout)["accepted"] is True, cancel.stderr
+        # An overlay waited for: cancelled from another command, reported as the overlay it is.
+        waiting = subprocess.Popen([sys.executable, "-m", "services.impctl", "spiral", "--radius", "0.005", "--spacing",
+                                    "0.002", "--id", "s1", "--fade", "0.3", "--wait"], stdout=subprocess.PIPE,
+                                   stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+        spiral = Lines(waiting)
+        try:
+            spiral.wait_for(r"^accepted: spiral s1$", timeout=20)
+            time.sleep(0.5)
+            cancel = impctl("--json", "cancel", "--overlays-only", env=env)
+            assert cancel.returncode == 0 and json.loads(cancel.stdout)["accepted"] is True, cancel.stderr
+            end = spiral.wait_for(r"^cancelled \(faded out\): overlay s1 after (\d+\.\d\d) s$", timeout=30)
+            assert float(end.group(1)) >= 0.3  # at least its fade-out
+            assert waiting.wait(timeout=10) == 0
+        finally:
+            if waiting.poll() is None:
+                waiting.kill()
+                waiting.wait(timeout=10)
+            spiral.close()
         bad = impctl("spiral", "--radius", "0.5", "--spacing", "0.002", env=env)
         assert bad.returncode == 1 and "radius_m = 0.5 m exceeds its maximum 0.2 m" in bad.stderr, bad.stderr
         unreachable = impctl("goto", "2.0", "0", "0.4", env=env)
@@ -444,6 +458,29 @@ def test_commands_without_services_and_a_service_that_does_not_come_up(tmp_path)
         assert not [pid for pid in pids if _alive(pid)]
     finally:
         _kill_leftovers(pids)
+
+
+def test_events_with_nothing_to_show_say_so(monkeypatch, capsys):
+    class Quiet:
+        def __enter__(self):
+            from common.keys import Keys
+
+            self.keys = Keys()
+            return self
+
+        def __exit__(self, *exc):
+            return None
+
+        def event_queue(self):
+            return queue.Queue()
+
+    monkeypatch.setattr(cli, "_client", lambda args: Quiet())
+    assert cli.main(["events", "--timeout", "0.3"]) == 0
+    out = capsys.readouterr()
+    assert re.fullmatch(r"no events on lab/iiwa/events in 0\.[3-9] s\n", out.out), out
+    assert cli.main(["--json", "events", "--timeout", "0.2"]) == 0
+    out = capsys.readouterr()
+    assert out.out == "" and out.err.startswith("no events on lab/iiwa/events in ")
 
 
 def test_progress_line_and_summary():

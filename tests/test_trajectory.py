@@ -262,6 +262,40 @@ def test_spiral_overlay_in_the_tool_plane_through_the_core():
     assert np.linalg.norm(measured - refs[-2]) < 0.003
 
 
+def test_the_end_of_an_overlay_is_reported_with_its_id_how_and_duration():
+    loop = Loop()
+    loop.run(5)
+    # A circle of one turn: 2 pi 3 mm at 20 mm/s with 0.2 s ramps, then the radius fades out (0.225 s).
+    circle = TrajectoryOverlay(kind="circle", radius_m=0.003, speed_m_s=0.02, turns=1.0, normal=[0, 0, 1], fade_s=0.2,
+                               overlay_id="c1")
+    loop.submit_trajectory(circle)
+    planned = Overlay("circle", 0.003, 0.02, np.array([0.0, 0.0, 1.0]), turns=1.0, fade_s=0.2).duration_s
+    loop.run(int(planned / DT) + 20)
+    ended = [s for s in loop.statuses if s.last_overlay_id == "c1"]
+    assert ended and ended[0].overlay_id == "" and ended[0].last_overlay_end == "finished"
+    assert ended[0].last_overlay_duration_s == pytest.approx(planned, abs=2 * DT)
+    assert all(s.last_overlay_id == "" for s in loop.statuses[:-len(ended)])
+    # Cancelled after 0.5 s: it fades out over its 0.2 s and reports 0.7 s.
+    loop.submit_trajectory(TrajectoryOverlay(kind="spiral", radius_m=0.01, speed_m_s=0.01, ring_spacing_m=0.003,
+                                             normal=[0, 0, 1], fade_s=0.2, overlay_id="s1"))
+    loop.run(500)
+    loop.submit_trajectory(TrajectoryCancel(motion=False, overlays=True))
+    loop.run(300)
+    last = loop.statuses[-1]
+    assert (last.last_overlay_id, last.last_overlay_end) == ("s1", "cancelled")
+    assert last.last_overlay_duration_s == pytest.approx(0.7, abs=3 * DT)
+    # Replaced by another overlay, then preempted by another source writing the reference.
+    loop.submit_trajectory(TrajectoryOverlay(kind="circle", radius_m=0.003, speed_m_s=0.02, overlay_id="a"))
+    loop.run(100)
+    loop.submit_trajectory(TrajectoryOverlay(kind="circle", radius_m=0.003, speed_m_s=0.02, overlay_id="b"))
+    loop.run(100)
+    assert (loop.statuses[-1].last_overlay_id, loop.statuses[-1].last_overlay_end) == ("a", "replaced")
+    loop.trajectory.preempt("a person wrote the reference")
+    loop.run(101)  # idle statuses every 100 steps carry it too
+    assert (loop.statuses[-1].last_overlay_id, loop.statuses[-1].last_overlay_end) == ("b", "preempted")
+    assert loop.statuses[-1].state == "idle"
+
+
 def test_done_needs_the_measured_pose_within_tolerance():
     loop = Loop(make_config(trajectory={"settle_timeout_s": 0.5}))
     loop.run(5)

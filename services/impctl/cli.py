@@ -186,9 +186,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _client(args: argparse.Namespace):
-    from services.impctl.client import Client
+    from services.impctl.client import open_client
 
-    return Client(args.endpoint, args.ns or "lab", args.robot or "iiwa", args.timeout)
+    return open_client(args)
 
 
 def _print_json(data: Any) -> None:
@@ -335,7 +335,9 @@ def cmd_perturb(args: argparse.Namespace, watch_s: float = 0.3) -> int:
 def cmd_events(args: argparse.Namespace) -> int:
     with _client(args) as client:
         events = client.event_queue()
-        deadline = None if args.follow else time.monotonic() + args.timeout
+        started = time.monotonic()
+        deadline = None if args.follow else started + args.timeout
+        shown = 0
         try:
             while deadline is None or time.monotonic() < deadline:
                 wait = 0.2 if deadline is None else max(0.0, min(0.2, deadline - time.monotonic()))
@@ -344,12 +346,16 @@ def cmd_events(args: argparse.Namespace) -> int:
                 except queue.Empty:
                     continue
                 data = event if isinstance(event, dict) else msgspec.to_builtins(event)
+                shown += 1
                 if args.json:
                     _print_json(data)
                 else:
                     print(render.event_line(data), flush=True)
         except KeyboardInterrupt:
             pass  # the way to end --follow
+        if not shown:  # silence would look like a hang or a broken command; stdout keeps JSON lines only
+            print(f"no events on {client.keys.events} in {time.monotonic() - started:.1f} s",
+                  file=sys.stderr if args.json else sys.stdout, flush=True)
     return 0
 
 

@@ -83,6 +83,11 @@ def refused(endpoint: str) -> bool:
         return False  # unknown (a timeout, a name that does not resolve): let zenoh decide
 
 
+def open_client(args) -> Client:
+    """The client session the parsed global options name (``--endpoint``, ``--ns``, ``--robot``, ``--timeout``)."""
+    return Client(args.endpoint, args.ns or "lab", args.robot or "iiwa", args.timeout)
+
+
 class Client:
     """One zenoh client session to the router at ``endpoint``, for the robot ``<ns>/<robot>``."""
 

@@ -38,9 +38,9 @@ def register(command) -> None:
 
 
 def _client(args: argparse.Namespace):
-    from services.impctl.client import Client
+    from services.impctl.client import open_client
 
-    return Client(args.endpoint, args.ns or "lab", args.robot or "iiwa", args.timeout)
+    return open_client(args)
 
 
 def _confirm(client, key: str, message, what: str) -> str:

@@ -2,7 +2,9 @@
 
 Every goal is submitted with a confirming get, so a rejection (unreachable, bad limit) is printed where
 the user typed, with the service's reason. ``--wait`` follows ``trajectory/status`` with a progress bar
-until the goal ends, and exits 0 only when it is done.
+until the goal ends, and exits 0 only when it is done. For an overlay (``spiral``, ``circle``) it waits until
+the overlay has ended and reports how (finished or cancelled, both after fading out, exit 0; preempted or
+replaced, exit 1) and how long it ran.
 """
 
 from __future__ import annotations
@@ -27,9 +29,11 @@ from common.messages import (
     TrajectoryStatus,
 )
 from services.impctl import build, render
+from services.impctl.client import open_client
 from services.impctl.errors import CliError
 
 TERMINAL = TRAJECTORY_END_STATES
+OVERLAY_ENDS_OK = ("finished", "cancelled")
 HINT = "start it with `impctl sim` (the trajectory service runs there)"
 
 
@@ -129,8 +133,8 @@ def wait_for(client, statuses: queue.Queue, goal_id: str, duration_s: float | No
         except queue.Empty:
             continue
         mine = status.overlay_id == goal_id if overlay else status.goal_id == goal_id
-        if overlay and seen and not mine:
-            return _finish(status, "done", json_out)  # the overlay is over
+        if overlay and status.last_overlay_id == goal_id and (seen or not mine):
+            return _finish_overlay(status, json_out)  # the overlay is over
         if not mine:
             continue
         seen, last = True, status
@@ -143,6 +147,18 @@ def wait_for(client, statuses: queue.Queue, goal_id: str, duration_s: float | No
             return _finish(status, status.state, json_out)
     raise CliError(f"{goal_id}: no end within the expected time" + (f" (last state {last.state})" if last else
                                                                     " (no status at all: is the trajectory service running?)"))
+
+
+def _finish_overlay(status: TrajectoryStatus, json_out: bool) -> int:
+    """The end of an overlay: its id, how it ended and how long it ran, from the first status after it."""
+    how, duration_s = status.last_overlay_end, status.last_overlay_duration_s
+    if json_out:
+        print(json.dumps({"overlay_id": status.last_overlay_id, "end": how, "duration_s": duration_s,
+                          "seq": status.seq, "stamp_ns": status.stamp_ns}), flush=True)
+    else:
+        faded = " (faded out)" if how in OVERLAY_ENDS_OK else ""
+        print(f"{how}{faded}: overlay {status.last_overlay_id} after {duration_s:.2f} s")
+    return 0 if how in OVERLAY_ENDS_OK else 1
 
 
 def _finish(status: TrajectoryStatus, state: str, json_out: bool) -> int:
@@ -192,11 +208,9 @@ def cancel_running(client) -> None:
 
 
 def _overlay(args: argparse.Namespace, kind: str, **fields) -> int:
-    from services.impctl.cli import _client
-
     message = TrajectoryOverlay(kind=kind, radius_m=args.radius, speed_m_s=args.speed, normal=list(args.normal),
                                 frame=args.frame, fade_s=args.fade, overlay_id=args.overlay_id, source="impctl", **fields)
-    with _client(args) as client:
+    with open_client(args) as client:
         statuses = _status_queue(client) if args.wait else None
         reply = submit(client, client.keys.trajectory_overlay, message)
         if args.json and not args.wait:
@@ -217,13 +231,11 @@ def cmd_circle(args: argparse.Namespace) -> int:
 
 
 def cmd_cancel(args: argparse.Namespace) -> int:
-    from services.impctl.cli import _client
-
     if args.overlays_only and args.motion_only:
         raise CliError("--overlays-only and --motion-only exclude each other", code=2)
     message = TrajectoryCancel(goal_id=args.goal_id, motion=not args.overlays_only, overlays=not args.motion_only,
                                source="impctl")
-    with _client(args) as client:
+    with open_client(args) as client:
         reply = submit(client, client.keys.trajectory_cancel, message)
     if args.json:
         print(json.dumps({"command": "cancel", **reply}), flush=True)

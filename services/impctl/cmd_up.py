@@ -95,16 +95,14 @@ def _state_dir(args: argparse.Namespace) -> Path:
 
 
 def _running(state_dir: Path) -> dict | None:
-    """The state of the launch in ``state_dir`` if its supervisor still runs, else None."""
+    """The state of the launch in ``state_dir`` if its supervisor still runs, else None (also when stale)."""
+    from services.impctl.supervisor import launch_running
+
     try:
         data = json.loads((state_dir / "up.json").read_text())
     except (OSError, ValueError):
         return None
-    try:
-        os.kill(int(data["pid"]), 0)
-    except (OSError, KeyError, ValueError, TypeError):
-        return None
-    return data if data.get("state") in ("starting", "ready", "stopping") else None
+    return data if isinstance(data, dict) and launch_running(data) else None
 
 
 def cmd_up(args: argparse.Namespace) -> int:

@@ -2,10 +2,15 @@
 
 Start order: router (ready when its TCP port accepts), then gateway, controller and trajectory (ready
 when their liveliness tokens are seen); in lockstep the trajectory generator is a clock participant.
-While running: one status line a second. On Ctrl-C, SIGTERM or after ``duration_s``: children are
-stopped in reverse order, each with SIGINT, then SIGTERM, then SIGKILL after a grace period. Children
-run in their own session (a terminal's Ctrl-C reaches only the launcher, which orders the shutdown)
-and, on Linux, get SIGTERM if the launcher dies.
+While running: one status line a second. On Ctrl-C, SIGTERM, SIGHUP or after ``duration_s``: children are
+stopped in reverse order, each with SIGINT, then SIGTERM, then SIGKILL after a grace period (a second
+signal shortens the grace periods). Children run in their own session (a terminal's Ctrl-C reaches only
+the launcher, which orders the shutdown) and, on Linux, get SIGTERM if the launcher dies.
+
+The launcher's own output never keeps it from stopping the children: a stdout or stderr that breaks
+(``| tee`` killed by the same Ctrl-C, ``| head``, a closed terminal) is dropped and taken as a stop request,
+as SIGPIPE would end any other program, and the shutdown goes on; the children's output is read to the end
+all the same (a child blocked on a full pipe could not stop), and no write waits long for another.
 
 ``run_sim(SimOptions(...))`` is the whole command as a function, for tests and scripts.
 """
@@ -102,6 +107,81 @@ def _die_with_parent():
     return preexec
 
 
+class StopFlag:
+    """A stop request that a signal handler can set without taking a lock.
+
+    A ``threading.Event`` is not safe there: the handler runs on the main thread between two bytecodes,
+    possibly while that thread holds the event's own lock inside ``wait``, and ``set`` would deadlock.
+    This is a counter (the first request stops, a second one hurries) that ``wait`` polls.
+    """
+
+    poll_s = 0.05
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def set(self) -> None:
+        self.count += 1
+
+    def request(self) -> None:
+        """Stop, without counting as a second request (no hurry)."""
+        self.count = max(self.count, 1)
+
+    def is_set(self) -> bool:
+        return self.count > 0
+
+    @property
+    def hurried(self) -> bool:
+        return self.count > 1
+
+    def wait(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not self.is_set():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            time.sleep(min(left, self.poll_s))
+        return True
+
+
+def stop_signals(stop: StopFlag) -> dict[int, Any]:
+    """Install SIGINT, SIGTERM and SIGHUP handlers (main thread only) that count into ``stop``. Returns the
+    previous handlers, for ``restore_signals``."""
+    def handler(signum, frame) -> None:
+        stop.set()
+
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            previous[sig] = signal.signal(sig, handler)
+    return previous
+
+
+def restore_signals(previous: dict[int, Any]) -> None:
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
+
+
+def _silence(stream) -> None:
+    """Point a broken standard stream at /dev/null, so that the interpreter's last flush does not fail."""
+    try:
+        fd = stream.fileno()
+    except (OSError, ValueError, AttributeError):
+        return
+    if fd not in (1, 2):
+        return
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, fd)
+        os.close(devnull)
+    except OSError:
+        pass
+
+
+HURRIED_GRACE_S = 1.0
+"""Grace period per signal once a second stop signal came."""
+
+
 class Child:
     """One service process; its stdout and stderr are read by threads, echoed and the tail kept."""
 
@@ -131,7 +211,10 @@ class Child:
                 self.tail.append(line)
                 if is_err:
                     self.err_tail.append(line)
-                echo(self.name, line)
+                try:
+                    echo(self.name, line)
+                except Exception:  # noqa: BLE001 - keep draining: a child blocked on a full pipe cannot stop
+                    pass
         except (OSError, ValueError):
             pass  # the pipe was closed at shutdown
 
@@ -151,8 +234,9 @@ class Child:
             except (OSError, ValueError):
                 pass
 
-    def stop(self, grace_s: float) -> tuple[int | None, str]:
-        """SIGINT, then SIGTERM, then SIGKILL; returns the exit code and the signal that ended it."""
+    def stop(self, grace_s: float, stop: StopFlag | None = None) -> tuple[int | None, str]:
+        """SIGINT, then SIGTERM, then SIGKILL; returns the exit code and the signal that ended it. Once a
+        second stop request came (``stop.hurried``), each grace period is cut to at most ``HURRIED_GRACE_S``."""
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
             if self.proc.poll() is not None:
                 break
@@ -160,11 +244,16 @@ class Child:
                 self.proc.send_signal(sig)
             except ProcessLookupError:
                 break
-            try:
-                self.proc.wait(grace_s if sig != signal.SIGKILL else 5.0)
-                return self.proc.returncode, sig.name
-            except subprocess.TimeoutExpired:
-                continue
+            start, limit = time.monotonic(), grace_s if sig != signal.SIGKILL else 5.0
+            while True:
+                try:
+                    self.proc.wait(0.1)
+                    return self.proc.returncode, sig.name
+                except subprocess.TimeoutExpired:
+                    pass
+                waited = time.monotonic() - start
+                if waited >= limit or (stop is not None and stop.hurried and waited >= HURRIED_GRACE_S):
+                    break
         return self.proc.poll(), "exited"
 
 
@@ -175,54 +264,78 @@ class Console:
     name = "impctl"
     """How its messages begin."""
 
+    write_wait_s = 1.0
+    """How long a write waits for another one to finish (a reader that stopped reading our pipe) before it
+    is dropped: output is best effort, stopping the services is not."""
+
     def __init__(self, out: TextIO | None, err: TextIO | None, json_lines: bool) -> None:
-        self.out = out or sys.stdout
-        self.err = err or sys.stderr
+        self.out: TextIO | None = out or sys.stdout
+        self.err: TextIO | None = err or sys.stderr
         self.json_lines = json_lines
         self._print_lock = threading.Lock()
         self._tty = not json_lines and hasattr(self.out, "isatty") and self.out.isatty()
         self._line_drawn = False
+        self.on_broken = None
+        """Called (once per stream) when ``out`` or ``err`` breaks: launchers stop then."""
+
+    def _write(self, which: str, text: str) -> None:
+        """Write to ``out`` or ``err`` (lock held); a stream that fails (EPIPE, EIO after a hang-up, closed) is
+        dropped for good instead of raising."""
+        stream = getattr(self, which)
+        if stream is None:
+            return
+        try:
+            stream.write(text)
+            stream.flush()
+        except (OSError, ValueError):
+            setattr(self, which, None)
+            if which == "out":
+                self._tty = self._line_drawn = False
+            _silence(stream)
+            if self.on_broken is not None:
+                self.on_broken()
+
+    def _output(self, *parts: tuple[str, str], clear: bool = True) -> None:
+        if not self._print_lock.acquire(timeout=self.write_wait_s):
+            return
+        try:
+            if clear:
+                self._clear_line()
+            for which, text in parts:
+                self._write(which, text)
+        finally:
+            self._print_lock.release()
 
     def _clear_line(self) -> None:
         if self._line_drawn:
-            self.out.write("\r\033[K")
-            self.out.flush()
             self._line_drawn = False
+            self._write("out", "\r\033[K")
 
     def say(self, text: str) -> None:
-        with self._print_lock:
-            self._clear_line()
-            if self.json_lines:
-                return
-            print(text, file=self.out, flush=True)
+        self._output(*([] if self.json_lines else [("out", text + "\n")]))
 
     def emit(self, event: str, **data: Any) -> None:
         """A JSON line for ``--json`` (stdout holds nothing else then)."""
         if self.json_lines:
-            with self._print_lock:
-                print(json.dumps({"event": event, **data}), file=self.out, flush=True)
+            self._output(("out", json.dumps({"event": event, **data}) + "\n"), clear=False)
 
     def echo(self, name: str, line: str) -> None:
-        with self._print_lock:
-            self._clear_line()
-            print(f"[{name}] {line}", file=self.err, flush=True)
+        self._output(("err", f"[{name}] {line}\n"))
+
+    def error(self, text: str) -> None:
+        """One line on stderr."""
+        self._output(("err", text + "\n"))
 
     def status_line(self, text: str) -> None:
-        with self._print_lock:
-            if self._tty:
-                self.out.write("\r\033[K" + text)
-                self._line_drawn = True
-                self.out.flush()
-            else:
-                print(text, file=self.out, flush=True)
+        if self._tty:
+            self._output(("out", "\r\033[K" + text), clear=False)
+            self._line_drawn = self.out is not None
+        else:
+            self._output(("out", text + "\n"), clear=False)
 
     def fail(self, exc: LaunchError) -> None:
         """A start-up failure: its line, then the child's last lines indented."""
-        with self._print_lock:
-            self._clear_line()
-            print(f"{self.name}: {exc}", file=self.err, flush=True)
-            for line in exc.detail:
-                print(f"    {line}", file=self.err, flush=True)
+        self._output(("err", f"{self.name}: {exc}\n"), *[("err", f"    {line}\n") for line in exc.detail])
 
 
 class Launcher(Console):
@@ -232,7 +345,8 @@ class Launcher(Console):
         super().__init__(out, err, options.json)
         self.o = options
         self.children: list[Child] = []
-        self.stop_event = threading.Event()
+        self.stop_event = StopFlag()
+        self.on_broken = self.stop_event.request
         self.bus = None
 
     # -- lifecycle ----------------------------------------------------------------------------------
@@ -330,7 +444,11 @@ class Launcher(Console):
             self.bus = None
         results = {}
         for child in reversed(self.children):
-            code, how = child.stop(self.o.grace_s)
+            try:
+                code, how = child.stop(self.o.grace_s, self.stop_event)
+            except Exception as exc:  # noqa: BLE001 - the next child is stopped all the same
+                child.proc.kill()
+                code, how = child.proc.poll(), f"SIGKILL ({type(exc).__name__})"
             child.drain(0.5)
             child.close_pipes()
             results[child.name] = {"pid": child.pid, "exit_code": code, "stopped_by": how}
@@ -338,10 +456,7 @@ class Launcher(Console):
 
     def run(self, install_signals: bool = True) -> int:
         o = self.o
-        previous = {}
-        if install_signals and threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-                previous[sig] = signal.signal(sig, lambda *_: self.stop_event.set())
+        previous = stop_signals(self.stop_event) if install_signals else {}
         code = 0
         try:
             try:
@@ -363,24 +478,22 @@ class Launcher(Console):
             self.fail(exc)
             code = 1
         except (BusError, OSError) as exc:
-            with self._print_lock:
-                self._clear_line()
-                print(f"impctl sim: {' '.join(str(exc).split())}", file=self.err, flush=True)
+            self.error(f"impctl sim: {' '.join(str(exc).split())}")
             code = 1
         except KeyboardInterrupt:
             pass  # stopping during start-up is a normal stop
+        except Exception as exc:  # noqa: BLE001 - the children must still be stopped
+            self.error(f"impctl sim: {' '.join(str(exc).split()) or type(exc).__name__}")
+            code = 1
         finally:
-            with self._print_lock:
-                self._clear_line()
             if self.children:
                 self.say("impctl sim: stopping " + ", ".join(c.name for c in reversed(self.children)))
             results = self.shutdown()
             self.emit("stopped", children=results, exit_code=code)
-            forced = [n for n, r in results.items() if r["stopped_by"] in ("SIGTERM", "SIGKILL")]
+            forced = [n for n, r in results.items() if r["stopped_by"].startswith(("SIGTERM", "SIGKILL"))]
             if self.children:
                 self.say("impctl sim: stopped" + (f" ({', '.join(forced)} needed SIGTERM/SIGKILL)" if forced else ""))
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
+            restore_signals(previous)
         return code
 
     def _monitor(self, keys: Keys) -> None:

@@ -4,12 +4,17 @@ Start order from ``depends_on``; each dependency waited for as its condition say
 its health check: a port that accepts, or a liveliness token). During start-up a service that exits
 ends the launch with its last lines of output (a missing model, a bad config, a port in use). Once
 ready, restart policies apply: ``on-failure[:N]`` restarts after a non-zero exit (or a signal),
-``always`` and ``unless-stopped`` after any exit, with a growing back-off. On Ctrl-C, SIGTERM or after
-``duration_s`` the services stop in reverse start order (SIGINT, then SIGTERM, then SIGKILL after a
-grace period each), so the recorder, started early, finalises its file after the others stopped.
+``always`` and ``unless-stopped`` after any exit, with a growing back-off. On Ctrl-C, SIGTERM, SIGHUP or
+after ``duration_s`` the services stop in reverse start order (SIGINT, then SIGTERM, then SIGKILL after a
+grace period each; a second signal shortens them), so the recorder, started early, finalises its file
+after the others stopped. That shutdown happens whatever ended the run: a broken stdout or stderr (a
+``| tee`` that died with the same Ctrl-C, ``| head``, a closed terminal) silences the launcher's own output
+and stops the launch, and any exception in the launcher still stops every service.
 
-The state of a launch (supervisor pid, services, pids, restarts) is kept in ``<state_dir>/up.json`` and
-every service's output in ``<state_dir>/logs/<service>.log``, for ``impctl down`` and ``impctl logs``.
+The state of a launch (supervisor pid and its start time, services, pids, restarts) is kept in
+``<state_dir>/up.json`` and every service's output in ``<state_dir>/logs/<service>.log``, for ``impctl
+down`` and ``impctl logs``. A state whose supervisor is gone (or whose pid now belongs to another process)
+is stale and does not block the next launch (``launch_running``).
 """
 
 from __future__ import annotations
@@ -18,16 +23,48 @@ import json
 import os
 import signal
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
 from services.impctl.compose import Deployment, ServiceSpec
-from services.impctl.launcher import ROOT, Child, Console, LaunchError, _die_with_parent
+from services.impctl.launcher import (
+    ROOT,
+    Child,
+    Console,
+    LaunchError,
+    StopFlag,
+    _die_with_parent,
+    restore_signals,
+    stop_signals,
+)
 
 STATE_FILE = "up.json"
+
+
+def process_start_ticks(pid: int) -> int | None:
+    """When process ``pid`` started (clock ticks since boot, Linux ``/proc``), or None if unknown or gone:
+    tells a live launch from a later process that got the same pid."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[19])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def launch_running(data: dict) -> bool:
+    """Whether the launch that wrote ``data`` (an ``up.json``) still runs: its supervisor pid is alive,
+    is the same process (start time, where known) and the state is not final."""
+    try:
+        pid = int(data["pid"])
+        os.kill(pid, 0)
+    except (OSError, KeyError, ValueError, TypeError):
+        return False
+    recorded, now = data.get("pid_start"), process_start_ticks(pid)
+    if recorded is not None and now is not None and recorded != now:
+        return False  # the pid was reused
+    return data.get("state") in ("starting", "ready", "stopping")
 
 
 @dataclass
@@ -69,7 +106,8 @@ class Supervisor(Console):
         super().__init__(out, err, options.json)
         self.d, self.o = deployment, options
         self.services = {name: Running(deployment.services[name]) for name in deployment.order}
-        self.stop_event = threading.Event()
+        self.stop_event = StopFlag()
+        self.on_broken = self.stop_event.request
         self.bus = None
         self._logs: dict[str, Any] = {}
         self.state = "starting"
@@ -90,7 +128,8 @@ class Supervisor(Console):
 
     def _write_state(self) -> None:
         data = {
-            "pid": os.getpid(), "state": self.state, "compose": str(self.d.path), "endpoint": self.o.endpoint,
+            "pid": os.getpid(), "pid_start": process_start_ticks(os.getpid()), "state": self.state,
+            "compose": str(self.d.path), "endpoint": self.o.endpoint,
             "prefix": self.o.prefix, "description": self.o.description, "logs": str(self.o.state_dir / "logs"),
             "services": {n: {"pid": r.child.pid if r.child else None, "status": r.status, "restarts": r.restarts,
                              "exit_code": r.exit_code, "restart": r.spec.restart} for n, r in self.services.items()},
@@ -280,8 +319,9 @@ class Supervisor(Console):
     # -- stop ---------------------------------------------------------------------------------------
 
     def shutdown(self) -> dict[str, Any]:
+        """Stop every service in reverse start order; nothing here may keep a later service running."""
         self.state = "stopping"
-        self._write_state()
+        self._try_write_state()
         if self.bus is not None:
             try:
                 self.bus.close()
@@ -293,23 +333,33 @@ class Supervisor(Console):
             r = self.services[name]
             if r.child is None:
                 continue
-            code, how = r.child.stop(self.o.grace_s)
+            try:
+                code, how = r.child.stop(self.o.grace_s, self.stop_event)
+            except Exception as exc:  # noqa: BLE001 - the next service is stopped all the same
+                r.child.proc.kill()
+                code, how = r.child.proc.poll(), f"SIGKILL ({type(exc).__name__})"
             r.child.drain(0.5)
             r.child.close_pipes()
             r.status = "stopped"
             results[name] = {"pid": r.child.pid, "exit_code": code, "stopped_by": how, "restarts": r.restarts}
         for log in self._logs.values():
-            log.close()
+            try:
+                log.close()
+            except OSError:
+                pass
         return results
 
+    def _try_write_state(self) -> None:
+        try:
+            self._write_state()
+        except OSError as exc:
+            self.error(f"impctl up: cannot write {self.o.state_dir / STATE_FILE}: {exc.strerror or exc}")
+
     def run(self, install_signals: bool = True) -> int:
-        previous = {}
-        if install_signals and threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-                previous[sig] = signal.signal(sig, lambda *_: self.stop_event.set())
-        (self.o.state_dir / "logs").mkdir(parents=True, exist_ok=True)
+        previous = stop_signals(self.stop_event) if install_signals else {}
         code = 0
         try:
+            (self.o.state_dir / "logs").mkdir(parents=True, exist_ok=True)
             self._write_state()
             self.start()
             self.state = "ready"
@@ -325,23 +375,20 @@ class Supervisor(Console):
             code = 1
         except KeyboardInterrupt:
             pass  # a stop during start-up is a normal stop
-        except Exception as exc:  # the services must still be stopped
+        except Exception as exc:  # noqa: BLE001 - the services must still be stopped
             self.state = "failed"
-            print(f"impctl up: {' '.join(str(exc).split()) or type(exc).__name__}", file=self.err, flush=True)
+            self.error(f"impctl up: {' '.join(str(exc).split()) or type(exc).__name__}")
             code = 1
         finally:
-            with self._print_lock:
-                self._clear_line()
             running = [n for n in reversed(self.d.order) if self.services[n].child is not None]
             if running:
                 self.say("impctl up: stopping " + ", ".join(running))
             results = self.shutdown()
             self.state = "stopped" if code == 0 else "failed"
-            self._write_state()
+            self._try_write_state()
             self.emit("stopped", services=results, exit_code=code)
-            forced = [n for n, r in results.items() if r["stopped_by"] in ("SIGTERM", "SIGKILL")]
+            forced = [n for n, r in results.items() if r["stopped_by"].startswith(("SIGTERM", "SIGKILL"))]
             if running:
                 self.say("impctl up: stopped" + (f" ({', '.join(forced)} needed SIGTERM/SIGKILL)" if forced else ""))
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
+            restore_signals(previous)
         return code

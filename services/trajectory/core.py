@@ -110,6 +110,8 @@ class TrajectoryGenerator:
         self._overlay_state = "off"
         self._last_goal: tuple[str, str] = ("", "")
         """The goal that ended last and its final state, reported in every status."""
+        self._last_overlay: tuple[str, str, float] = ("", "", 0.0)
+        """The overlay that ended last: its id, how (``OverlayEnd``) and how long it ran [s], in every status."""
         self._terminal: TrajectoryStatus | None = None
         self._q_measured: np.ndarray | None = None
         self._dt = 0.001
@@ -137,6 +139,7 @@ class TrajectoryGenerator:
         if self._active is not None:
             self._finish("preempted", reason)
         if self._overlay is not None:
+            self._end_overlay("preempted", self._seq)
             self._overlay = None
             self._overlay_state = "off"
         if self._terminal is not None:
@@ -273,6 +276,7 @@ class TrajectoryGenerator:
                 events.append(self._event("info", f"overlay_{o.state}", f"overlay {self._overlay_id}: {o.state}"))
             self._overlay_state = o.state
             if o.state == "off":
+                self._end_overlay("cancelled" if self._overlay.cancelled else "finished", nxt)
                 self._overlay = None
         header = {"seq": state.seq, "stamp_ns": state.stamp_ns, "source": SOURCE}
         reference = PoseReference(pose_base=Pose(position.tolist(), base.quat_wxyz.tolist()), twist_base=twist.tolist(), **header)
@@ -313,6 +317,8 @@ class TrajectoryGenerator:
                 normal = np.asarray(message.normal, float)
                 if message.frame == "tool":
                     normal = matrix_from_quat(self._start_sample(seq).quat_wxyz) @ normal
+                if self._overlay is not None:
+                    self._end_overlay("replaced", seq)
                 self._overlay = Overlay(message.kind, message.radius_m, message.speed_m_s, normal,
                                         ring_spacing_m=message.ring_spacing_m, spiral_back=message.spiral_back,
                                         turns=message.turns, fade_s=message.fade_s)
@@ -327,7 +333,7 @@ class TrajectoryGenerator:
         measured_p = np.asarray(state.pose_tool_base.position_m)
         measured_q = np.asarray(state.pose_tool_base.quat_wxyz)
         overlay = {"overlay_id": self._overlay_id if self._overlay is not None else "", "overlay_state": self._overlay_state}
-        last = {"last_goal_id": self._last_goal[0], "last_goal_state": self._last_goal[1]}
+        last = {"last_goal_id": self._last_goal[0], "last_goal_state": self._last_goal[1], **self._last_overlay_fields()}
         if a is None:
             return TrajectoryStatus(goal_id="", state="idle", reference_base=reference.pose_base,
                                     twist_base=reference.twist_base, **overlay, **header, **last)
@@ -387,7 +393,15 @@ class TrajectoryGenerator:
 
     def _idle_status(self, state: RobotState) -> TrajectoryStatus:
         return TrajectoryStatus(goal_id="", state="idle", seq=state.seq, stamp_ns=state.stamp_ns, source=SOURCE,
-                                last_goal_id=self._last_goal[0], last_goal_state=self._last_goal[1])
+                                last_goal_id=self._last_goal[0], last_goal_state=self._last_goal[1],
+                                **self._last_overlay_fields())
+
+    def _end_overlay(self, how: str, seq: int) -> None:
+        self._last_overlay = (self._overlay_id, how, max(seq - self._overlay_start, 0) * self._dt)
+
+    def _last_overlay_fields(self) -> dict:
+        overlay_id, how, duration_s = self._last_overlay
+        return {"last_overlay_id": overlay_id, "last_overlay_end": how, "last_overlay_duration_s": duration_s}
 
     def _event(self, level: str, code: str, message: str) -> Event:
         return Event(level=level, code=code, message=message, key="trajectory", seq=max(self._seq, 0), source=SOURCE)

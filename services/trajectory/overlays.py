@@ -128,6 +128,11 @@ class Overlay:
             return 2.0 * self.ramp.duration_s if self.spiral_back else None
         return None if self.ramp is None else self.ramp.duration_s + self.radial_fade_s
 
+    @property
+    def cancelled(self) -> bool:
+        """A cancel started its fade-out."""
+        return self._cancel_at is not None
+
     def cancel(self, t_s: float) -> None:
         """Start fading the offset out at ``t_s`` (time since the overlay's start)."""
         if self._cancel_at is None:
