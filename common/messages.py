@@ -144,6 +144,9 @@ class ControllerStatus(Message, kw_only=True):
     torque_limited: bool
     tick_compute_us: float
     """Wall time of the law in this step [us]; the one field that is not deterministic."""
+    inputs_received: int | None = None
+    """Inputs (config, reference, wrench; accepted or rejected) the node had received since its start when it took
+    this step: where each recorded input took effect, for a bit-identical ``impctl rerun``. None in older files."""
 
 
 class Perturbation(Message, kw_only=True):
@@ -300,6 +303,9 @@ class TrajectoryStatus(Message, kw_only=True):
     """The overlay that ended last (also in idle statuses), how it ended and how long it ran (robot time)."""
     last_overlay_end: OverlayEnd = ""
     last_overlay_duration_s: float = 0.0
+    inputs_received: int | None = None
+    """Inputs (goals, cancels, overlays, other sources' references; accepted or rejected) the node had received
+    since its start when it took this step: where each recorded input took effect, for ``impctl rerun``."""
 
 
 # -- force/torque estimator ----------------------------------------------------------------------
@@ -332,6 +338,9 @@ class FtWrench(Message, kw_only=True):
     torque_source: FtTorqueSource = "observer"
     tau_external_observer_nm: JointVec | None = None
     """The observer's estimate run beside the robot's (``torque_source = "robot"``), else None [N m]."""
+    inputs_received: int | None = None
+    """Bias resets (accepted or rejected) the node had received since its start when it took this step: where each
+    recorded one took effect, for a bit-identical ``impctl rerun``. None in older files."""
     tau_residual_nm: float = 0.0
     """Norm of the part of ``tau_external_nm`` that no wrench at the tool explains (contact elsewhere on
     the arm, or model error) [N m]."""

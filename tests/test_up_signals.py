@@ -182,6 +182,37 @@ def test_closing_the_terminal_stops_the_launch(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_stalled_reader_never_keeps_the_launch_from_stopping(tmp_path):
+    # stderr (the services' echoed output, 20 kB/s here) is a pipe nobody reads: it is full within seconds.
+    up = subprocess.Popen(_up_command(tmp_path, "-f", str(_chatty(tmp_path)), "--port", str(free_port())).split(),
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=_env())
+    reader = threading.Thread()
+    try:
+        ready = b""
+        while b"Ctrl-C to stop" not in ready:
+            ready += up.stdout.readline()
+            assert up.poll() is None, ready
+        pids = _pids(ready.decode())
+        reader = threading.Thread(target=up.stdout.read, daemon=True)
+        reader.start()
+        time.sleep(5.0)
+        up.send_signal(signal.SIGINT)
+        assert up.wait(timeout=30) == 0
+        assert _gone(pids.values(), 10) == []
+        state = json.loads((tmp_path / "state" / "up.json").read_text())
+        assert {s["status"] for s in state["services"].values()} == {"stopped"}
+        assert all(s["pid"] for s in state["services"].values())
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait(timeout=10)
+        if reader.ident is not None:
+            reader.join(timeout=5)
+        up.stdout.close()
+        up.stderr.close()
+
+
+@pytest.mark.slow
 def test_a_broken_stdout_stops_the_launch_and_a_second_sigterm_hurries_it(tmp_path):
     # `impctl up | head -1`: the reader goes away; the launch stops as SIGPIPE would stop any program.
     up = subprocess.Popen(_up_command(tmp_path, "-f", str(_chatty(tmp_path)), "--port", str(free_port()), "--no-echo")

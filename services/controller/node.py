@@ -32,6 +32,8 @@ class ControllerNode:
         self._last_seq = -1
         self._last_command: bytes | None = None
         self.steps = 0
+        self.inputs_received = 0
+        """Inputs taken so far, reported with each step (where each took effect, for a re-run)."""
         self._put_command = bus.publisher(self.keys.command, control=True)
         self._put_status = bus.publisher(self.keys.controller_status, control=True)
         self._inputs = {
@@ -48,11 +50,17 @@ class ControllerNode:
 
     def _submit(self, key: str, payload: bytes) -> dict | str:
         """Decode, validate and queue an input; returns the reply with its warnings, or the reason it was rejected."""
+        counted = False
         try:
             message = decode(payload, self._inputs[key])
             with self._lock:
+                self.inputs_received += 1  # with the submit: a step sees both or neither
+                counted = True
                 warnings = self.core.submit(message)
         except (InvalidMessage, Rejected) as exc:
+            if not counted:
+                with self._lock:
+                    self.inputs_received += 1
             reason = f"{exc}; nothing was applied"
             self.events.emit("error", "rejected", reason, key=key)
             return reason
@@ -83,6 +91,7 @@ class ControllerNode:
             t0 = time.perf_counter_ns()
             result = self.core.step(state)
             result.status.tick_compute_us = (time.perf_counter_ns() - t0) * 1e-3
+            result.status.inputs_received = self.inputs_received
             self._last_seq = state.seq
             self._last_command = encode(result.command)
             self.steps += 1

@@ -29,6 +29,8 @@ class FtEstimatorNode:
         self.ack = config.gateway.mode == "lockstep" and SOURCE in config.gateway.lockstep_participants
         self._lock = threading.Lock()
         self.steps = 0
+        self.inputs_received = 0
+        """Bias resets taken so far, reported with each estimate (where each took effect, for a re-run)."""
         self._put_wrench = bus.publisher(self.keys.ft_wrench, control=True)  # reliable: every step is recorded
         self._put_ack = bus.publisher(self.keys.clock_ack, control=True)
         # A get with or without a request zeroes; the reply confirms it is queued (or says why not).
@@ -39,11 +41,17 @@ class FtEstimatorNode:
 
     def _submit(self, key: str, payload: bytes) -> dict | str:
         """Decode, validate and queue a bias reset; returns the reply with its warnings, or the reason it was rejected."""
+        counted = False
         try:
             request = decode(payload, FtZero) if payload else FtZero()
             with self._lock:
+                self.inputs_received += 1  # with the submit: a step sees both or neither
+                counted = True
                 warnings = self.core.submit(request)
         except (InvalidMessage, Rejected) as exc:
+            if not counted:
+                with self._lock:
+                    self.inputs_received += 1
             reason = f"{exc}; nothing was applied"
             self.events.emit("error", "rejected", reason, key=key)
             return reason
@@ -59,6 +67,7 @@ class FtEstimatorNode:
         try:
             with self._lock:
                 result = self.core.step(state)
+                result.wrench.inputs_received = self.inputs_received
                 self.steps += 1
         except Exception as exc:  # noqa: BLE001 - an estimator fault must never take the process down
             self.events.emit("error", "ft_step_failed", f"{type(exc).__name__}: {exc}; estimator restarted",

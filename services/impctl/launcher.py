@@ -10,7 +10,8 @@ the launcher, which orders the shutdown) and, on Linux, get SIGTERM if the launc
 The launcher's own output never keeps it from stopping the children: a stdout or stderr that breaks
 (``| tee`` killed by the same Ctrl-C, ``| head``, a closed terminal) is dropped and taken as a stop request,
 as SIGPIPE would end any other program, and the shutdown goes on; the children's output is read to the end
-all the same (a child blocked on a full pipe could not stop), and no write waits long for another.
+all the same (a child blocked on a full pipe could not stop). A reader that stops reading (``| less``
+left alone) makes lines drop, never the launcher wait: a write waits at most ``write_wait_s`` for room.
 
 ``run_sim(SimOptions(...))`` is the whole command as a function, for tests and scripts.
 """
@@ -20,6 +21,7 @@ from __future__ import annotations
 import collections
 import json
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -264,9 +266,10 @@ class Console:
     name = "impctl"
     """How its messages begin."""
 
-    write_wait_s = 1.0
-    """How long a write waits for another one to finish (a reader that stopped reading our pipe) before it
-    is dropped: output is best effort, stopping the services is not."""
+    write_wait_s = 0.5
+    """How long a line waits for room in a stalled output (or for another line being written) before it is
+    dropped; once one was dropped the next ones do not wait until the output takes lines again. Output is
+    best effort, stopping the services is not."""
 
     def __init__(self, out: TextIO | None, err: TextIO | None, json_lines: bool) -> None:
         self.out: TextIO | None = out or sys.stdout
@@ -275,6 +278,7 @@ class Console:
         self._print_lock = threading.Lock()
         self._tty = not json_lines and hasattr(self.out, "isatty") and self.out.isatty()
         self._line_drawn = False
+        self._stalled: set[str] = set()
         self.on_broken = None
         """Called (once per stream) when ``out`` or ``err`` breaks: launchers stop then."""
 
@@ -285,8 +289,22 @@ class Console:
         if stream is None:
             return
         try:
-            stream.write(text)
+            try:
+                fd = stream.fileno()
+            except (OSError, ValueError, AttributeError):  # not a file (a test's StringIO): cannot stall
+                stream.write(text)
+                stream.flush()
+                return
             stream.flush()
+            data = text.encode(getattr(stream, "encoding", None) or "utf-8", errors="replace")
+            while data:
+                # Write only what fits now (at most PIPE_BUF once select says there is room): never block.
+                wait = 0.0 if which in self._stalled else self.write_wait_s
+                if not select.select([], [fd], [], wait)[1]:
+                    self._stalled.add(which)
+                    return
+                self._stalled.discard(which)
+                data = data[os.write(fd, data[:4096]):]
         except (OSError, ValueError):
             setattr(self, which, None)
             if which == "out":

@@ -47,6 +47,9 @@ class Adapter(Protocol):
         """The node's reaction to one input (``via`` = ``put`` or ``query``): ``(canonical relative key,
         payload)`` in publication order."""
 
+    # Optional: ``prepare(recording)`` before the first ``feed`` (to read where the live service took each
+    # input, ``rerun_inputs.InputPlacement``), and ``finish()`` after the last, returning outputs still due.
+
 
 def load_adapter(service: str, config: StackConfig) -> Adapter:
     if service not in SERVICES:
@@ -182,6 +185,9 @@ def _write(recording: Recording, adapter: Adapter, stream, out: Path, overrides:
 
     inputs = recorded_outputs = new_outputs = copied = 0
     sequence: dict[int, int] = {}
+    if hasattr(adapter, "prepare"):
+        adapter.prepare(recording)
+    last_log_time = 0
 
     def add(channel_id: int, log_time: int, publish_time: int, data: bytes) -> None:
         sequence[channel_id] = (sequence.get(channel_id, 0) + 1) & 0xFFFFFFFF
@@ -197,6 +203,7 @@ def _write(recording: Recording, adapter: Adapter, stream, out: Path, overrides:
                 continue
         add(copied_channel(channel), message.log_time, message.publish_time, message.data)
         copied += 1
+        last_log_time = message.log_time
         if channel.derived or canonical not in adapter.input_keys:
             continue
         inputs += 1
@@ -204,6 +211,10 @@ def _write(recording: Recording, adapter: Adapter, stream, out: Path, overrides:
             header = read_header(payload)
             add(output_channel(out_key), message.log_time, header.stamp_ns if header else 0, payload)
             new_outputs += 1
+    for out_key, payload in adapter.finish() if hasattr(adapter, "finish") else []:
+        header = read_header(payload)
+        add(output_channel(out_key), last_log_time, header.stamp_ns if header else 0, payload)
+        new_outputs += 1
     result = RerunResult(source=str(recording.path), output=str(out), service=adapter.service, inputs=inputs,
                          outputs_recorded=recorded_outputs, outputs_new=new_outputs, copied=copied, overrides=overrides)
     writer.add_metadata(RERUN_METADATA, {

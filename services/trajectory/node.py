@@ -34,6 +34,8 @@ class TrajectoryNode:
         self._last_seq = -1
         self._last_status = b""
         self.failures: list[str] = []
+        self.inputs_received = 0
+        """Inputs taken so far (and other sources' references), reported with each status, for a re-run."""
         self._put_reference = bus.publisher(self.keys.reference, control=True)
         self._put_status = bus.publisher(self.keys.trajectory_status, control=True)
         self._put_ack = bus.publisher(self.keys.clock_ack, control=True)
@@ -69,14 +71,20 @@ class TrajectoryNode:
     def _submit(self, key: str, payload: bytes) -> dict | str:
         """Decode, validate and queue an input; returns the reply, or the reason it was rejected."""
         goal_id = ""
+        counted = False
         try:
             message = decode(payload, self._inputs[key])
             goal_id = getattr(message, "goal_id", "") or getattr(message, "overlay_id", "")
             if isinstance(message, TrajectoryGoal | TrajectoryOverlay):
                 self._controller_reference()
             with self._lock:
+                self.inputs_received += 1  # with the submit: a step sees both or neither
+                counted = True
                 input_id, warnings, duration = self.core.submit(message)
         except (InvalidMessage, Rejected) as exc:
+            if not counted:
+                with self._lock:
+                    self.inputs_received += 1
             reason = f"{exc}; nothing was applied"
             self.events.emit("error", "rejected", reason, key=key)
             if key == self.keys.trajectory_goal:
@@ -99,6 +107,7 @@ class TrajectoryNode:
         if reference.source == SOURCE:
             return
         with self._lock:
+            self.inputs_received += 1
             events = self.core.preempt(f"another source ({reference.source or 'unnamed'}) wrote {key}")
         for event in events:
             self.events.publish(event)
@@ -121,6 +130,8 @@ class TrajectoryNode:
             else:
                 repeated = False
                 out = self.core.step(state)
+                if out.status is not None:
+                    out.status.inputs_received = self.inputs_received
                 self._last_seq = state.seq
         if out is not None:
             if out.reference is not None:
