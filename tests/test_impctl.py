@@ -318,7 +318,7 @@ def test_sim_end_to_end():
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     env = _env(IMP_ENDPOINT=endpoint)
-    launcher = subprocess.Popen([sys.executable, "-m", "services.impctl", "sim", "--port", str(port), "--duration", "25",
+    launcher = subprocess.Popen([sys.executable, "-m", "services.impctl", "sim", "--port", str(port), "--duration", "120",
                                  "--mode", "lockstep"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 cwd=ROOT, env=env)
     pids: list[int] = []
