@@ -86,6 +86,7 @@ def session(tmp_path_factory) -> Path:
     return files[0]
 
 
+@pytest.mark.slow
 def test_the_session_records_where_each_input_took_effect(session):
     counts: dict[str, int] = {}
     with open_recording(session) as rec:

@@ -255,6 +255,7 @@ def test_a_broken_stdout_stops_the_launch_and_a_second_sigterm_hurries_it(tmp_pa
         up.stdout.close()
 
 
+@pytest.mark.slow
 def test_an_exception_in_the_launcher_still_stops_every_service_in_reverse_order(tmp_path):
     deployment = load_compose(_chatty(tmp_path), {**os.environ}, set())
     out, err = io.StringIO(), io.StringIO()
