@@ -458,7 +458,8 @@ class Robot:
                   overlay: bool = False, settle_s: float | None = None,
                   on_status: Callable[[TrajectoryStatus], None] | None = None) -> TrajectoryStatus:
         """Follow ``statuses`` until goal (or overlay) ``goal_id`` ends; returns its last status. An overlay
-        has ended when the status names another overlay (or none) after naming it."""
+        has ended at the first status that names it as the last overlay (``last_overlay_id``): that status
+        says how it ended (``last_overlay_end``) and how long it ran (``last_overlay_duration_s``)."""
         settle_s = (600.0 if overlay else 30.0) if settle_s is None else settle_s
         limit = time.monotonic() + (duration_s or 0.0) * 3.0 + settle_s + self.timeout_s
         last: TrajectoryStatus | None = None
@@ -470,8 +471,8 @@ class Robot:
             if not isinstance(status, TrajectoryStatus):
                 continue
             mine = status.overlay_id == goal_id if overlay else status.goal_id == goal_id
-            if overlay and last is not None and not mine:
-                return last  # the overlay is over: its own last status
+            if overlay and status.last_overlay_id == goal_id and (last is not None or not mine):
+                return status  # the overlay is over
             if not mine:
                 continue
             last = status

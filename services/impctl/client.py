@@ -18,7 +18,12 @@ from common.messages import ControllerStatus, Event, RobotState
 from impedance_stack.client import START_HINT, Robot, Sampler, SubmitResult, refused
 from services.impctl.errors import CliError
 
-__all__ = ["START_HINT", "Client", "Sampler", "SubmitResult", "refused", "summarize_state", "summarize_status"]
+__all__ = ["START_HINT", "Client", "open_client", "Sampler", "SubmitResult", "refused", "summarize_state", "summarize_status"]
+
+
+def open_client(args) -> Client:
+    """The client session the parsed global options name (``--endpoint``, ``--ns``, ``--robot``, ``--timeout``)."""
+    return Client(args.endpoint, args.ns or "lab", args.robot or "iiwa", args.timeout)
 
 
 class Client(Robot):

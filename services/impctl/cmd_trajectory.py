@@ -2,7 +2,9 @@
 
 Every goal is submitted with a confirming get, so a rejection (unreachable, bad limit) is printed where
 the user typed, with the service's reason. ``--wait`` follows ``trajectory/status`` with a progress bar
-until the goal ends, and exits 0 only when it is done.
+until the goal ends, and exits 0 only when it is done. For an overlay (``spiral``, ``circle``) it waits until
+the overlay has ended and reports how (finished or cancelled, both after fading out, exit 0; preempted or
+replaced, exit 1) and how long it ran.
 """
 
 from __future__ import annotations
@@ -22,9 +24,11 @@ from common.messages import (
     TrajectoryStatus,
 )
 from services.impctl import build, render
+from services.impctl.client import open_client
 from services.impctl.errors import CliError
 
 TERMINAL = TRAJECTORY_END_STATES
+OVERLAY_ENDS_OK = ("finished", "cancelled")
 HINT = "start it with `impctl up` (the trajectory service runs there)"
 
 
@@ -104,8 +108,21 @@ def wait_for(client, statuses, goal_id: str, duration_s: float | None, *, json_o
             sys.stderr.flush()
 
     status = client.wait_goal(statuses, goal_id, duration_s, overlay=overlay, settle_s=settle_s, on_status=draw)
-    # An overlay that ended while the motion goes on: its own last status, reported as done.
-    return _finish(status, status.state if status.state in TERMINAL else "done", json_out)
+    if overlay and status.last_overlay_id == goal_id:
+        return _finish_overlay(status, json_out)
+    return _finish(status, status.state, json_out)
+
+
+def _finish_overlay(status: TrajectoryStatus, json_out: bool) -> int:
+    """The end of an overlay: its id, how it ended and how long it ran, from the first status after it."""
+    how, duration_s = status.last_overlay_end, status.last_overlay_duration_s
+    if json_out:
+        print(json.dumps({"overlay_id": status.last_overlay_id, "end": how, "duration_s": duration_s,
+                          "seq": status.seq, "stamp_ns": status.stamp_ns}), flush=True)
+    else:
+        faded = " (faded out)" if how in OVERLAY_ENDS_OK else ""
+        print(f"{how}{faded}: overlay {status.last_overlay_id} after {duration_s:.2f} s")
+    return 0 if how in OVERLAY_ENDS_OK else 1
 
 
 def _finish(status: TrajectoryStatus, state: str, json_out: bool) -> int:
@@ -146,11 +163,9 @@ def cancel_running(client) -> None:
 
 
 def _overlay(args: argparse.Namespace, kind: str, **fields) -> int:
-    from services.impctl.cli import _client
-
     message = TrajectoryOverlay(kind=kind, radius_m=args.radius, speed_m_s=args.speed, normal=list(args.normal),
                                 frame=args.frame, fade_s=args.fade, overlay_id=args.overlay_id, source="impctl", **fields)
-    with _client(args) as client:
+    with open_client(args) as client:
         statuses = _status_queue(client) if args.wait else None
         reply = submit(client, client.keys.trajectory_overlay, message)
         if args.json and not args.wait:
@@ -171,13 +186,11 @@ def cmd_circle(args: argparse.Namespace) -> int:
 
 
 def cmd_cancel(args: argparse.Namespace) -> int:
-    from services.impctl.cli import _client
-
     if args.overlays_only and args.motion_only:
         raise CliError("--overlays-only and --motion-only exclude each other", code=2)
     message = TrajectoryCancel(goal_id=args.goal_id, motion=not args.overlays_only, overlays=not args.motion_only,
                                source="impctl")
-    with _client(args) as client:
+    with open_client(args) as client:
         reply = submit(client, client.keys.trajectory_cancel, message)
     if args.json:
         print(json.dumps({"command": "cancel", **reply}), flush=True)

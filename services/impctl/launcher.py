@@ -1,19 +1,28 @@
 """What ``impctl up`` launches with: child processes whose output threads read, the launcher's console
-(one-line messages, JSON lines, a status line), and the errors of a start-up.
+(one-line messages, JSON lines, a status line), the stop flag its signals set, and the errors of a start-up.
 
 Children run in their own session (a terminal's Ctrl-C reaches only the launcher, which orders the shutdown)
 and, on Linux, get SIGTERM if the launcher dies.
+
+The launcher's own output never keeps it from stopping the children: a stdout or stderr that breaks
+(``| tee`` killed by the same Ctrl-C, ``| head``, a closed terminal) is dropped and taken as a stop request,
+as SIGPIPE would end any other program, and the shutdown goes on; the children's output is read to the end
+all the same (a child blocked on a full pipe could not stop). A reader that stops reading (``| less``
+left alone) makes lines drop, never the launcher wait: a write waits at most ``write_wait_s`` for room.
 """
 
 from __future__ import annotations
 
 import collections
 import json
+import os
+import select
 import signal
 import socket
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -60,6 +69,81 @@ def _die_with_parent():
     return preexec
 
 
+class StopFlag:
+    """A stop request that a signal handler can set without taking a lock.
+
+    A ``threading.Event`` is not safe there: the handler runs on the main thread between two bytecodes,
+    possibly while that thread holds the event's own lock inside ``wait``, and ``set`` would deadlock.
+    This is a counter (the first request stops, a second one hurries) that ``wait`` polls.
+    """
+
+    poll_s = 0.05
+
+    def __init__(self) -> None:
+        self.count = 0
+
+    def set(self) -> None:
+        self.count += 1
+
+    def request(self) -> None:
+        """Stop, without counting as a second request (no hurry)."""
+        self.count = max(self.count, 1)
+
+    def is_set(self) -> bool:
+        return self.count > 0
+
+    @property
+    def hurried(self) -> bool:
+        return self.count > 1
+
+    def wait(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not self.is_set():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            time.sleep(min(left, self.poll_s))
+        return True
+
+
+def stop_signals(stop: StopFlag) -> dict[int, Any]:
+    """Install SIGINT, SIGTERM and SIGHUP handlers (main thread only) that count into ``stop``. Returns the
+    previous handlers, for ``restore_signals``."""
+    def handler(signum, frame) -> None:
+        stop.set()
+
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            previous[sig] = signal.signal(sig, handler)
+    return previous
+
+
+def restore_signals(previous: dict[int, Any]) -> None:
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
+
+
+def _silence(stream) -> None:
+    """Point a broken standard stream at /dev/null, so that the interpreter's last flush does not fail."""
+    try:
+        fd = stream.fileno()
+    except (OSError, ValueError, AttributeError):
+        return
+    if fd not in (1, 2):
+        return
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, fd)
+        os.close(devnull)
+    except OSError:
+        pass
+
+
+HURRIED_GRACE_S = 1.0
+"""Grace period per signal once a second stop signal came."""
+
+
 class Child:
     """One service process; its stdout and stderr are read by threads, echoed and the tail kept."""
 
@@ -89,7 +173,10 @@ class Child:
                 self.tail.append(line)
                 if is_err:
                     self.err_tail.append(line)
-                echo(self.name, line)
+                try:
+                    echo(self.name, line)
+                except Exception:  # noqa: BLE001 - keep draining: a child blocked on a full pipe cannot stop
+                    pass
         except (OSError, ValueError):
             pass  # the pipe was closed at shutdown
 
@@ -109,8 +196,9 @@ class Child:
             except (OSError, ValueError):
                 pass
 
-    def stop(self, grace_s: float) -> tuple[int | None, str]:
-        """SIGINT, then SIGTERM, then SIGKILL; returns the exit code and the signal that ended it."""
+    def stop(self, grace_s: float, stop: StopFlag | None = None) -> tuple[int | None, str]:
+        """SIGINT, then SIGTERM, then SIGKILL; returns the exit code and the signal that ended it. Once a
+        second stop request came (``stop.hurried``), each grace period is cut to at most ``HURRIED_GRACE_S``."""
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
             if self.proc.poll() is not None:
                 break
@@ -118,11 +206,16 @@ class Child:
                 self.proc.send_signal(sig)
             except ProcessLookupError:
                 break
-            try:
-                self.proc.wait(grace_s if sig != signal.SIGKILL else 5.0)
-                return self.proc.returncode, sig.name
-            except subprocess.TimeoutExpired:
-                continue
+            start, limit = time.monotonic(), grace_s if sig != signal.SIGKILL else 5.0
+            while True:
+                try:
+                    self.proc.wait(0.1)
+                    return self.proc.returncode, sig.name
+                except subprocess.TimeoutExpired:
+                    pass
+                waited = time.monotonic() - start
+                if waited >= limit or (stop is not None and stop.hurried and waited >= HURRIED_GRACE_S):
+                    break
         return self.proc.poll(), "exited"
 
 
@@ -133,51 +226,91 @@ class Console:
     name = "impctl"
     """How its messages begin."""
 
+    write_wait_s = 0.5
+    """How long a line waits for room in a stalled output (or for another line being written) before it is
+    dropped; once one was dropped the next ones do not wait until the output takes lines again. Output is
+    best effort, stopping the services is not."""
+
     def __init__(self, out: TextIO | None, err: TextIO | None, json_lines: bool) -> None:
-        self.out = out or sys.stdout
-        self.err = err or sys.stderr
+        self.out: TextIO | None = out or sys.stdout
+        self.err: TextIO | None = err or sys.stderr
         self.json_lines = json_lines
         self._print_lock = threading.Lock()
         self._tty = not json_lines and hasattr(self.out, "isatty") and self.out.isatty()
         self._line_drawn = False
+        self._stalled: set[str] = set()
+        self.on_broken = None
+        """Called (once per stream) when ``out`` or ``err`` breaks: launchers stop then."""
+
+    def _write(self, which: str, text: str) -> None:
+        """Write to ``out`` or ``err`` (lock held); a stream that fails (EPIPE, EIO after a hang-up, closed) is
+        dropped for good instead of raising."""
+        stream = getattr(self, which)
+        if stream is None:
+            return
+        try:
+            try:
+                fd = stream.fileno()
+            except (OSError, ValueError, AttributeError):  # not a file (a test's StringIO): cannot stall
+                stream.write(text)
+                stream.flush()
+                return
+            stream.flush()
+            data = text.encode(getattr(stream, "encoding", None) or "utf-8", errors="replace")
+            while data:
+                # Write only what fits now (at most PIPE_BUF once select says there is room): never block.
+                wait = 0.0 if which in self._stalled else self.write_wait_s
+                if not select.select([], [fd], [], wait)[1]:
+                    self._stalled.add(which)
+                    return
+                self._stalled.discard(which)
+                data = data[os.write(fd, data[:4096]):]
+        except (OSError, ValueError):
+            setattr(self, which, None)
+            if which == "out":
+                self._tty = self._line_drawn = False
+            _silence(stream)
+            if self.on_broken is not None:
+                self.on_broken()
+
+    def _output(self, *parts: tuple[str, str], clear: bool = True) -> None:
+        if not self._print_lock.acquire(timeout=self.write_wait_s):
+            return
+        try:
+            if clear:
+                self._clear_line()
+            for which, text in parts:
+                self._write(which, text)
+        finally:
+            self._print_lock.release()
 
     def _clear_line(self) -> None:
         if self._line_drawn:
-            self.out.write("\r\033[K")
-            self.out.flush()
             self._line_drawn = False
+            self._write("out", "\r\033[K")
 
     def say(self, text: str) -> None:
-        with self._print_lock:
-            self._clear_line()
-            if self.json_lines:
-                return
-            print(text, file=self.out, flush=True)
+        self._output(*([] if self.json_lines else [("out", text + "\n")]))
 
     def emit(self, event: str, **data: Any) -> None:
         """A JSON line for ``--json`` (stdout holds nothing else then)."""
         if self.json_lines:
-            with self._print_lock:
-                print(json.dumps({"event": event, **data}), file=self.out, flush=True)
+            self._output(("out", json.dumps({"event": event, **data}) + "\n"), clear=False)
 
     def echo(self, name: str, line: str) -> None:
-        with self._print_lock:
-            self._clear_line()
-            print(f"[{name}] {line}", file=self.err, flush=True)
+        self._output(("err", f"[{name}] {line}\n"))
+
+    def error(self, text: str) -> None:
+        """One line on stderr."""
+        self._output(("err", text + "\n"))
 
     def status_line(self, text: str) -> None:
-        with self._print_lock:
-            if self._tty:
-                self.out.write("\r\033[K" + text)
-                self._line_drawn = True
-                self.out.flush()
-            else:
-                print(text, file=self.out, flush=True)
+        if self._tty:
+            self._output(("out", "\r\033[K" + text), clear=False)
+            self._line_drawn = self.out is not None
+        else:
+            self._output(("out", text + "\n"), clear=False)
 
     def fail(self, exc: LaunchError) -> None:
         """A start-up failure: its line, then the child's last lines indented."""
-        with self._print_lock:
-            self._clear_line()
-            print(f"{self.name}: {exc}", file=self.err, flush=True)
-            for line in exc.detail:
-                print(f"    {line}", file=self.err, flush=True)
+        self._output(("err", f"{self.name}: {exc}\n"), *[("err", f"    {line}\n") for line in exc.detail])
