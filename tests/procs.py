@@ -36,16 +36,17 @@ class Stack:
         self._logs: list = []
         self.env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1"}
 
-    def start(self, service: str, *args: str, name: str | None = None) -> subprocess.Popen:
-        """Start ``python -m services.<service>``; ``name`` tells two instances of one service apart."""
+    def start(self, service: str, *args: str, name: str | None = None, env: dict[str, str] | None = None) -> subprocess.Popen:
+        """Start ``python -m services.<service>``; ``name`` tells two instances of one service apart; ``env``: more
+        environment variables for this process (its credentials, for one)."""
         if service == "router":
-            cmd = [sys.executable, "-m", "services.router", "--listen", self.endpoint]
+            cmd = [sys.executable, "-m", "services.router", "--listen", self.endpoint, *args]
         else:
             cmd = [sys.executable, "-m", f"services.{service}", "--config", str(self.config_path), *args]
         name = name or service
         log = open(self.tmp / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
         self._logs.append(log)
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(cmd, cwd=ROOT, env={**self.env, **(env or {})}, stdout=log, stderr=subprocess.STDOUT)
         self.procs[name] = proc
         if service == "router":
             self._wait_port()

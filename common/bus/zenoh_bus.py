@@ -4,26 +4,42 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import socket
+import ssl
 import threading
+import time
 
 import zenoh
 
 from common.bus.base import Bus, BusError, Callback, Publisher, QueryHandler
+from common.bus.credentials import Credentials, from_environment
 from common.config import BusConfig
 
 _log_started = False
+#: zenoh's own lines about a refused handshake: the bus says it once, in one line, with what to do.
+_LOG_FILTER = "error,zenoh_transport::unicast::establishment=off,zenoh::net::runtime::orchestrator=off"
+_ENDPOINT = re.compile(r"^(?P<proto>tcp|tls)/(?P<host>\[[^\]]+\]|[^:/\[\]]+):(?P<port>\d{1,5})$")
+ROUTER_WAIT_S = 1.0
+"""How long a peer waits after opening for its router to show up before it reports that none is connected."""
 
 
-def zenoh_config(bus: BusConfig, *, mode: str | None = None, listen: list[str] | None = None) -> zenoh.Config:
-    """A zenoh config from the session's ``[bus]``; ``ZENOH_CONFIG`` (a file) replaces it when set."""
+def zenoh_config(bus: BusConfig, *, mode: str | None = None, listen: list[str] | None = None,
+                 credentials: Credentials | None = None) -> zenoh.Config:
+    """A zenoh config from the session's ``[bus]`` and the process's credentials (see ``credentials``);
+    ``ZENOH_CONFIG`` (a file) replaces it when set."""
     path = os.environ.get("ZENOH_CONFIG")
     if path:
         try:
             return zenoh.Config.from_file(path)
         except Exception as exc:
             raise BusError(f"ZENOH_CONFIG={path}: cannot load zenoh config: {exc}") from None
+    credentials = credentials if credentials is not None else from_environment()
     config = zenoh.Config()
     mode = mode or bus.mode
+    if mode == "peer" and credentials.user is not None:
+        # Peer-to-peer links would carry data past the router, whose access control is the point of credentials.
+        mode = "client"
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", "false")
     if mode == "router":
@@ -36,7 +52,61 @@ def zenoh_config(bus: BusConfig, *, mode: str | None = None, listen: list[str] |
         if mode == "peer":
             # Peers meet through the router's gossip, then talk directly over loopback.
             config.insert_json5("listen/endpoints", json.dumps(listen or ["tcp/127.0.0.1:0"]))
+    apply_credentials(config, credentials)
     return config
+
+
+def apply_credentials(config: zenoh.Config, credentials: Credentials) -> None:
+    """User/password authentication and the TLS files, as zenoh 1.x names them."""
+    if credentials.user is not None:
+        config.insert_json5("transport/auth/usrpwd", json.dumps({"user": credentials.user, "password": credentials.password}))
+    tls = {}
+    if credentials.ca is not None:
+        tls["root_ca_certificate"] = credentials.ca
+    if credentials.cert is not None:
+        tls.update(connect_certificate=credentials.cert, connect_private_key=credentials.key)
+    for name, value in tls.items():
+        config.insert_json5(f"transport/link/tls/{name}", json.dumps(value))
+
+
+def refusal(endpoint: str, credentials: Credentials) -> str:
+    """Why a router that is there refused this session, in one line with what to do."""
+    match = _ENDPOINT.match(endpoint)
+    if match is None:
+        return f"cannot reach the zenoh router at {endpoint}"
+    host, port = match["host"].strip("[]"), int(match["port"])
+    try:
+        with socket.create_connection((host, port), timeout=1.0) as sock:
+            if match["proto"] == "tls":
+                problem = _tls_problem(sock, host, credentials)
+                if problem:
+                    return f"the zenoh router at {endpoint} {problem}"
+    except OSError:
+        return (f"cannot reach the zenoh router at {endpoint}: start it with `impctl sim`, `impctl up` or "
+                f"`python -m services.router`, or set [bus] endpoint")
+    if credentials.user is None:
+        return (f"the zenoh router at {endpoint} refused the session: it asks for a user and password, and none was "
+                f"given (set IMP_CREDENTIALS=FILE, or IMP_USER and IMP_PASSWORD)")
+    return f"the zenoh router at {endpoint} refused {credentials.who()}: wrong password or unknown user"
+
+
+def _tls_problem(sock: socket.socket, host: str, credentials: Credentials) -> str | None:
+    """A TLS handshake of our own, to tell an untrusted certificate from a refused login."""
+    if credentials.ca is None:
+        return "speaks TLS, and no certificate authority was given to check it (set ca in IMP_CREDENTIALS, or IMP_TLS_CA)"
+    try:
+        context = ssl.create_default_context(cafile=credentials.ca)
+        if credentials.cert is not None:
+            context.load_cert_chain(credentials.cert, credentials.key)
+    except (OSError, ssl.SSLError) as exc:
+        return f"cannot be checked: the TLS files of {credentials.origin} do not load ({exc})"
+    try:
+        with context.wrap_socket(sock, server_hostname=host):
+            return None
+    except ssl.SSLCertVerificationError as exc:
+        return f"presented a certificate that {credentials.ca} does not trust ({exc.verify_message}): refused"
+    except (OSError, ssl.SSLError) as exc:
+        return f"refused the TLS handshake ({getattr(exc, 'reason', None) or exc}): does it ask for a client certificate?"
 
 
 class ZenohBus(Bus):
@@ -45,19 +115,31 @@ class ZenohBus(Bus):
     def __init__(self, bus: BusConfig | None = None, *, mode: str | None = None, listen: list[str] | None = None) -> None:
         global _log_started
         if not _log_started:
-            zenoh.init_log_from_env_or("error")
+            zenoh.init_log_from_env_or(_LOG_FILTER)
             _log_started = True
         self.bus_config = bus or BusConfig()
+        credentials = from_environment()
+        config = zenoh_config(self.bus_config, mode=mode, listen=listen, credentials=credentials)
         try:
-            self.session = zenoh.open(zenoh_config(self.bus_config, mode=mode, listen=listen))
-        except zenoh.ZError as exc:
-            raise BusError(
-                f"cannot reach the zenoh router at {self.bus_config.endpoint} ({exc}): "
-                "start it with `impctl sim` or `python -m services.router`, or set [bus] endpoint"
-            ) from None
+            self.session = zenoh.open(config)
+        except zenoh.ZError:
+            raise BusError(refusal(self.bus_config.endpoint, credentials)) from None
+        if json.loads(config.get_json("mode")) != "router" and not self._router_connected():
+            # A peer opens even when the router refused it (it then has no one to talk to): say so instead.
+            self.session.close()
+            raise BusError(refusal(self.bus_config.endpoint, credentials) + " (the session opened, with no router)")
         self._declared: list[object] = []
         self._lock = threading.Lock()
         self._closed = False
+
+    def _router_connected(self) -> bool:
+        deadline = time.monotonic() + ROUTER_WAIT_S
+        while True:
+            if any(True for _ in self.session.info.routers_zid()):
+                return True
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
 
     def publisher(self, key: str, *, control: bool = False) -> Publisher:
         if control:

@@ -71,7 +71,7 @@ class Sampler:
 
 def refused(endpoint: str) -> bool:
     """True when a ``tcp/host:port`` endpoint refuses connections now (fails fast, before zenoh's timeout)."""
-    match = re.fullmatch(r"tcp/\[?([^\]]+?)\]?:(\d+)", endpoint.strip())
+    match = re.fullmatch(r"(?:tcp|tls)/\[?([^\]]+?)\]?:(\d+)", endpoint.strip())
     if not match:
         return False
     try:
@@ -96,8 +96,8 @@ class Client:
             raise CliError(f"cannot reach the zenoh router at {endpoint} (connection refused): {START_HINT}")
         try:
             self.bus = ZenohBus(BusConfig(endpoint=endpoint), mode="client")
-        except BusError:
-            raise CliError(f"cannot reach the zenoh router at {endpoint}: {START_HINT}") from None
+        except BusError as exc:  # the router is there but refused us (credentials, TLS): the bus says why
+            raise CliError(str(exc)) from None
         self._samplers: dict[str, Sampler] = {}
         self._publishers: dict[str, Any] = {}
 

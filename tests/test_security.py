@@ -1,0 +1,247 @@
+"""Who may command the arm: the secured router (TLS, user/password, access control) with real processes.
+
+A viewer's put on ``controller/config`` or ``robot/command`` is dropped by the router (the controller's values and
+the gateway's clock do not move); the operator's config and the controller's command get through. Wrong password,
+unknown user, no credentials and an untrusted certificate are each refused in one line, by a service and by impctl.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+
+from common.bus import BusError, ZenohBus
+from common.bus.credentials import load_file
+from common.config import BusConfig
+from common.keys import Keys
+from services.impctl.secrets import USERS, ensure_secrets, read_users
+from services.router.config import RouterConfigError, beyond_loopback, build, check_exposure
+from tests.procs import ROOT, Stack
+
+KEYS = Keys()
+
+
+@pytest.fixture(scope="module")
+def secrets_dir(tmp_path_factory):
+    return ensure_secrets(tmp_path_factory.mktemp("secrets") / "secrets")
+
+
+def _cred(secrets, user: str) -> dict[str, str]:
+    return {"IMP_CREDENTIALS": str(secrets.credentials(user))}
+
+
+def _bus(secrets, user: str, endpoint: str, mode: str = "client") -> ZenohBus:
+    old = os.environ.get("IMP_CREDENTIALS")
+    os.environ["IMP_CREDENTIALS"] = str(secrets.credentials(user))
+    try:
+        return ZenohBus(BusConfig(endpoint=endpoint), mode=mode)
+    finally:
+        if old is None:
+            os.environ.pop("IMP_CREDENTIALS")
+        else:
+            os.environ["IMP_CREDENTIALS"] = old
+
+
+def _secure_stack(tmp_path, secrets, config: dict | None = None) -> Stack:
+    stack = Stack(tmp_path, config)
+    stack.endpoint = f"tls/127.0.0.1:{stack.port}"
+    stack.start("router", "--secrets", str(secrets.directory))
+    return stack
+
+
+def _wait_alive(bus, names: set[str], timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        alive = {k.rsplit("/", 1)[-1] for k in bus.alive(KEYS.alive_all)}
+        if names <= alive:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"not alive after {timeout_s} s: {names - alive}")
+
+
+# -- the secrets folder -----------------------------------------------------------------------------
+
+
+def test_secrets_are_private_complete_and_kept(secrets_dir, tmp_path):
+    d = secrets_dir.directory
+    assert oct(d.stat().st_mode & 0o777) == "0o700"
+    files = [p for p in d.rglob("*") if p.is_file()]
+    assert len(files) == 5 + 4 * len(USERS)  # CA, router, users.txt; per user: credentials, zenoh config, cert, key
+    assert all(p.stat().st_mode & 0o777 == 0o600 for p in files), [(p, oct(p.stat().st_mode)) for p in files]
+    users = read_users(d / "users.txt")
+    assert sorted(users) == sorted(USERS) and len(set(users.values())) == len(USERS)
+    assert all(len(p) >= 32 for p in users.values())
+    creds = load_file(secrets_dir.credentials("operator"))
+    assert (creds.user, creds.password, creds.ca) == ("operator", users["operator"], str(d / "ca.pem"))
+    before = {p: p.read_bytes() for p in files}
+    ensure_secrets(d)  # a second launch keeps every secret handed out
+    assert {p: p.read_bytes() for p in files} == before
+
+
+def test_a_readable_credentials_file_is_refused(secrets_dir, tmp_path):
+    leaky = tmp_path / "leaky.toml"
+    leaky.write_text(secrets_dir.credentials("viewer").read_text())
+    leaky.chmod(0o644)
+    with pytest.raises(BusError, match="readable by others.*chmod 600"):
+        load_file(leaky)
+
+
+def test_a_real_robots_router_is_not_exposed_without_authentication(secrets_dir):
+    assert beyond_loopback(["tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tls/localhost:7447"]) == []
+    assert beyond_loopback(["tcp/0.0.0.0:7447", "tcp/192.168.1.5:7447"]) == ["tcp/0.0.0.0:7447", "tcp/192.168.1.5:7447"]
+    with pytest.raises(RouterConfigError, match="without authentication.*--insecure"):
+        check_exposure(["tcp/0.0.0.0:7447"], False, "fri", insecure=False)
+    check_exposure(["tcp/0.0.0.0:7447"], False, "fri", insecure=True)
+    check_exposure(["tcp/0.0.0.0:7447"], False, "sim", insecure=False)
+    check_exposure(["tls/0.0.0.0:7447"], True, "fri", insecure=False)
+    # The router process refuses before it binds anything.
+    out = subprocess.run([sys.executable, "-m", "services.router", "--listen", "tcp/0.0.0.0:1", "--robot", "fri"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "refusing to serve a real robot on tcp/0.0.0.0:1" in lines[0]
+    # The real robot's router leaves the simulation's inputs out of its access control.
+    sim = build(None, None, str(secrets_dir.directory), robot="sim").get_json("access_control/rules")
+    fri = build(None, None, str(secrets_dir.directory), robot="fri").get_json("access_control/rules")
+    assert "sim/perturb" in sim and "sim/perturb" not in fri and "robot/command" in fri
+
+
+# -- access control, with real processes ------------------------------------------------------------
+
+
+class Collector:
+    def __init__(self, bus, key):
+        self.items: list[dict] = []
+        bus.subscribe(key, lambda k, p: self.items.append(json.loads(p)))
+
+
+@pytest.mark.slow
+def test_only_the_controller_may_command_the_arm(tmp_path, secrets_dir):
+    # Lockstep with no participant but the controller, and no controller: the gateway steps only on a command.
+    stack = _secure_stack(tmp_path, secrets_dir, {"gateway": {"lockstep_participants": []}})
+    buses = []
+    try:
+        stack.start("gateway", "--endpoint", stack.endpoint, env=_cred(secrets_dir, "gateway"))
+        viewer, operator, controller = (_bus(secrets_dir, u, stack.endpoint) for u in ("viewer", "operator", "controller"))
+        buses += [viewer, operator, controller]
+        states = Collector(viewer, KEYS.state)
+        _wait_alive(viewer, {"gateway"})
+        deadline = time.monotonic() + 10
+        while not states.items and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert states.items and max(s["seq"] for s in states.items) == 0
+
+        def command(seq: int) -> bytes:
+            return json.dumps({"seq": seq, "source": "controller", "tau_nm": [0.0] * 7}).encode()
+
+        for bus in (viewer, operator):
+            bus.session.put(KEYS.command, command(0))
+        time.sleep(1.0)
+        assert max(s["seq"] for s in states.items) == 0, "a command from a viewer or operator moved the arm"
+        controller.session.put(KEYS.command, command(0))
+        deadline = time.monotonic() + 10
+        while max(s["seq"] for s in states.items) < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert max(s["seq"] for s in states.items) == 1, stack.log("gateway")
+        assert stack.alive("gateway") and stack.alive("router")
+    finally:
+        for bus in buses:
+            bus.close()
+        stack.stop()
+
+
+@pytest.mark.slow
+def test_a_viewer_cannot_change_the_controller_and_an_operator_can(tmp_path, secrets_dir):
+    stack = _secure_stack(tmp_path, secrets_dir, {"gateway": {"lockstep_participants": []}})
+    buses = []
+    try:
+        stack.start("gateway", "--endpoint", stack.endpoint, env=_cred(secrets_dir, "gateway"))
+        stack.start("controller", "--endpoint", stack.endpoint, env=_cred(secrets_dir, "controller"))
+        viewer, operator = _bus(secrets_dir, "viewer", stack.endpoint), _bus(secrets_dir, "operator", stack.endpoint)
+        buses += [viewer, operator]
+        commands = Collector(viewer, KEYS.command)
+        _wait_alive(viewer, {"gateway", "controller"})
+        deadline = time.monotonic() + 20
+        while len(commands.items) < 50 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(commands.items) >= 50, stack.log("controller")  # the controller commands the arm: the loop runs
+
+        def stiffness() -> list[float]:
+            replies = operator.get(KEYS.controller_config)
+            assert replies and replies[0][2], replies
+            return json.loads(replies[0][1])["stiffness_translational_n_m"]
+
+        before = stiffness()
+        change = json.dumps({"stiffness_translational_n_m": [321.0, 322.0, 323.0]}).encode()
+        viewer.session.put(KEYS.controller_config, change)
+        assert viewer.get(KEYS.controller_config, payload=change, timeout_s=1.0) == []  # the confirming get, dropped
+        assert viewer.get(KEYS.controller_config, timeout_s=1.0) == []  # input keys are the operator's to get
+        time.sleep(0.5)
+        assert stiffness() == before
+        operator.session.put(KEYS.controller_config, change)
+        deadline = time.monotonic() + 5
+        while stiffness() != [321.0, 322.0, 323.0] and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert stiffness() == [321.0, 322.0, 323.0]
+        # Reading what only answers is everyone's.
+        assert json.loads(viewer.get(f"{KEYS.prefix}/gateway/config")[0][1])["mode"] == "lockstep"
+        assert all(stack.alive(s) for s in ("router", "gateway", "controller"))
+    finally:
+        for bus in buses:
+            bus.close()
+        stack.stop()
+
+
+# -- refusals, in one line --------------------------------------------------------------------------
+
+
+def _bad_credentials(secrets_dir, tmp_path) -> dict[str, tuple[dict[str, str], str]]:
+    d = secrets_dir.directory
+    wrong = tmp_path / "wrong.toml"
+    wrong.write_text(f'user = "viewer"\npassword = "not-the-password"\nca = "{d / "ca.pem"}"\n')
+    unknown = tmp_path / "unknown.toml"
+    unknown.write_text(f'user = "mallory"\npassword = "x"\nca = "{d / "ca.pem"}"\n')
+    for f in (wrong, unknown):
+        f.chmod(0o600)
+    return {
+        "wrong password": ({"IMP_CREDENTIALS": str(wrong)}, "refused user 'viewer'"),
+        "unknown user": ({"IMP_CREDENTIALS": str(unknown)}, "refused user 'mallory'"),
+        "no credentials": ({"IMP_TLS_CA": str(d / "ca.pem")}, "asks for a user and password, and none was given"),
+    }
+
+
+@pytest.mark.slow
+def test_bad_credentials_are_refused_in_one_line_by_a_service_and_by_impctl(tmp_path, secrets_dir):
+    other = ensure_secrets(tmp_path / "other")  # a CA the router does not know
+    cases = _bad_credentials(secrets_dir, tmp_path)
+    cases["untrusted certificate"] = (_cred(other, "viewer"), "does not trust")
+    stack = _secure_stack(tmp_path, secrets_dir)
+    try:
+        env = {k: v for k, v in stack.env.items() if not k.startswith("IMP_")}
+        runs = {}
+        for case, (extra, expected) in cases.items():  # all at once: each is a process start-up of a few seconds
+            for who, argv in (("service", ["services.trajectory", "--endpoint", stack.endpoint]),
+                              ("impctl", ["services.impctl", "--endpoint", stack.endpoint, "status"])):
+                runs[case, who] = (expected, subprocess.Popen([sys.executable, "-m", *argv], cwd=ROOT, env={**env, **extra},
+                                                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+        # zenoh opens a peer session even when the router refused it (with its default config): the bus says that no
+        # router took it instead of running alone.
+        peer_config = tmp_path / "peer.json5"
+        peer_config.write_text(json.dumps({"mode": "peer", "connect": {"endpoints": [stack.endpoint]},
+                                           "scouting": {"multicast": {"enabled": False}},
+                                           "transport": {"link": {"tls": {"root_ca_certificate": str(secrets_dir.ca)}}}}))
+        runs["peer without credentials", "service"] = ("opened, with no router", subprocess.Popen(
+            [sys.executable, "-m", "services.trajectory", "--endpoint", stack.endpoint], cwd=ROOT,
+            env={**env, "ZENOH_CONFIG": str(peer_config)}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+        for (case, who), (expected, proc) in runs.items():
+            _, err = proc.communicate(timeout=120)
+            lines = err.strip().splitlines()
+            assert proc.returncode != 0 and len(lines) == 1 and expected in lines[0], (case, who, err)
+    finally:
+        stack.stop()
+
