@@ -21,6 +21,10 @@
 #   IMP_FRI_PORT    the FRI gateway's UDP port (default 30200)
 #   IMP_FRI_BIND    the address the FRI gateway (and fri-mock) bind (default 0.0.0.0)
 #   IMP_FRI_GATEWAY where fri-mock sends (default gateway, the service's name)
+#   IMP_SECRETS     a secrets folder (`impctl up --secure` makes one): the router then runs secured (TLS, users, access
+#                   control, deploy/zenoh-router-secure.json5); each service needs IMP_CREDENTIALS (default: not secured)
+#   IMP_MTLS        yes: the secured router also asks every client for a certificate (default no)
+#   IMP_INSECURE    yes: let a real robot's router (IMP_ROBOT=fri) listen beyond loopback without authentication
 
 name: impedance-stack
 
@@ -48,7 +52,8 @@ services:
   router:
     <<: *service
     restart: unless-stopped
-    command: ["python", "-m", "services.router", "--listen", "${IMP_LISTEN:-tcp/0.0.0.0:7447}"]
+    command: ["python", "-m", "services.router", "--listen", "${IMP_LISTEN:-tcp/0.0.0.0:7447}", "--robot", "${IMP_ROBOT:-sim}",
+              "--secrets", "${IMP_SECRETS:-}", "--mtls", "${IMP_MTLS:-no}", "--insecure", "${IMP_INSECURE:-no}"]
     ports:
       - "127.0.0.1:7447:7447"
     healthcheck:

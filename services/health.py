@@ -13,7 +13,7 @@ import socket
 import sys
 from dataclasses import dataclass
 
-_ENDPOINT = re.compile(r"^tcp/(?P<host>\[[^\]]+\]|[^:/]+):(?P<port>\d{1,5})$")
+_ENDPOINT = re.compile(r"^(?:tcp|tls)/(?P<host>\[[^\]]+\]|[^:/]+):(?P<port>\d{1,5})$")
 
 
 class HealthError(ValueError):
@@ -35,7 +35,7 @@ class HealthCheck:
             raise HealthError("--alive needs --endpoint (the router to ask)")
         for endpoint in (self.listen, self.endpoint):
             if endpoint is not None and not _ENDPOINT.match(endpoint):
-                raise HealthError(f"endpoint {endpoint!r} is not tcp/HOST:PORT")
+                raise HealthError(f"endpoint {endpoint!r} is not tcp/HOST:PORT or tls/HOST:PORT")
 
     def with_endpoint(self, endpoint: str) -> HealthCheck:
         """The same check against another router (``impctl up`` rewrites container names to loopback)."""

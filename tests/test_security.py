@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -21,7 +22,7 @@ from common.config import BusConfig
 from common.keys import Keys
 from services.impctl.secrets import USERS, ensure_secrets, read_users
 from services.router.config import RouterConfigError, beyond_loopback, build, check_exposure
-from tests.procs import ROOT, Stack
+from tests.procs import ROOT, Stack, free_port
 
 KEYS = Keys()
 
@@ -245,3 +246,74 @@ def test_bad_credentials_are_refused_in_one_line_by_a_service_and_by_impctl(tmp_
     finally:
         stack.stop()
 
+
+
+# -- impctl up --secure, and the README's session with credentials -----------------------------------
+
+
+def _readme_secure_session(state_dir, port: int) -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    block = text.split("<!-- secure zenoh-cli session", 1)[1].split("```sh\n", 1)[1].split("```", 1)[0]
+    # A busy machine takes seconds to start a zenoh client: the subscription gets longer.
+    return [line.replace("127.0.0.1:7447", f"127.0.0.1:{port}").replace(".impctl/", f"{state_dir}/")
+            .replace("timeout 5 ", "timeout 12 ")
+            for line in block.splitlines() if line.strip() and not line.startswith("#")]
+
+
+@pytest.mark.slow
+def test_up_secure_runs_the_stack_and_the_readme_session_with_credentials(tmp_path):
+    from tests.test_up import STACK, _end_up, _env, _start_up
+
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    state_dir = tmp_path / "state"
+    up, lines = _start_up(tmp_path, "--port", str(port), "--secure", "--recordings", str(tmp_path / "rec"))
+    pids: list[int] = []
+    bus = None
+    try:
+        ready = lines.wait_for("ready", timeout=150)
+        assert list(ready["pids"]) == list(STACK)
+        pids = list(ready["pids"].values())
+        secrets = state_dir / "secrets"
+        assert oct(secrets.stat().st_mode & 0o777) == "0o700"
+        session = _readme_secure_session(state_dir, port)
+        prelude = "; ".join(line for line in session if "=" in line.split()[0])
+        outputs = {}
+        for line in session:
+            if "=" in line.split()[0]:
+                continue
+            result = subprocess.run(["bash", "-c", f"{prelude}; {line}"], capture_output=True, text=True, timeout=60,
+                                    env=_env())
+            assert result.returncode in (0, 124), (line, result.stderr[-500:])
+            outputs[line] = result.stdout
+        gateway = json.loads(next(v for k, v in outputs.items() if "gateway/config" in k).strip().splitlines()[-1])
+        assert gateway["mode"] == "lockstep"
+        state = json.loads(next(v for k, v in outputs.items() if "robot/state" in k).strip().splitlines()[0])
+        assert state["seq"] > 0
+        time.sleep(0.5)
+        os.environ["IMP_CREDENTIALS"] = str(secrets / "credentials" / "operator.toml")
+        try:
+            bus = ZenohBus(BusConfig(endpoint=endpoint), mode="client")
+        finally:
+            del os.environ["IMP_CREDENTIALS"]
+        config = json.loads(bus.get(KEYS.controller_config)[0][1])
+        assert config["stiffness_translational_n_m"] == [800.0] * 3  # the operator's put, not the viewer's
+        status = subprocess.run([sys.executable, "-m", "services.impctl", "--endpoint", endpoint, "--json", "status"],
+                                cwd=ROOT, capture_output=True, text=True, timeout=60,
+                                env={**_env(), "IMP_CREDENTIALS": str(secrets / "credentials" / "operator.toml")})
+        assert status.returncode == 0, status.stderr
+        assert all(s["alive"] for name, s in json.loads(status.stdout)["services"].items() if name in STACK)
+        up.send_signal(signal.SIGINT)
+        assert up.wait(timeout=60) == 0, up.stderr.read()[-2000:]
+    finally:
+        _end_up(up, lines, bus, pids)
+
+
+def test_up_refuses_a_real_robot_open_to_the_network_without_authentication(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "services.impctl", "up", "--robot", "fri", "--bind", "0.0.0.0",
+                          "--port", str(free_port()), "--state-dir", str(tmp_path / "state")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 1 and len(lines) == 1, out.stderr
+    assert "refusing to serve a real robot on tcp/0.0.0.0" in lines[0] and "--insecure" in lines[0]
+    assert not (tmp_path / "state" / "up.json").exists()  # nothing was started

@@ -43,6 +43,14 @@ def register(command) -> None:
     p.add_argument("--start-timeout", type=float, default=90.0, metavar="S", help="how long start-up may take")
     p.add_argument("--json", action="store_true", help="JSON lines on stdout")
     p.add_argument("--no-echo", action="store_true", help="do not echo the services' output (it is in the logs)")
+    p.add_argument("--secure", action="store_true",
+                   help="run the secured router (TLS, a user and password per service and role, access control): "
+                        "makes a local CA, certificates and credentials under STATE_DIR/secrets/ when absent")
+    p.add_argument("--mtls", action="store_true", help="with --secure: also ask every process for its client certificate")
+    p.add_argument("--bind", default="127.0.0.1", metavar="IP",
+                   help="the address the router listens on (default: %(default)s, this machine only)")
+    p.add_argument("--insecure", action="store_true",
+                   help="let a real robot's router (--robot fri) listen beyond loopback without authentication")
 
     p = command("down", cmd_down, "stop a launch started with `impctl up --detach`", with_globals=False)
     p.add_argument("--state-dir", default=".impctl", metavar="DIR", help="the launch's state directory (default: %(default)s)")
@@ -59,11 +67,17 @@ def register(command) -> None:
 
 def interpolation_env(args: argparse.Namespace) -> dict[str, str]:
     """The variables compose.yaml reads, set for a launch on this machine."""
-    endpoint = f"tcp/127.0.0.1:{args.port}"
+    scheme = "tls" if getattr(args, "secure", False) else "tcp"
+    endpoint = f"{scheme}/127.0.0.1:{args.port}"
+    bind = getattr(args, "bind", "127.0.0.1")
     env = dict(os.environ)
     env.update({"IMP_ROBOT": args.robot, "IMP_NS": args.ns, "IMP_NAME": args.name, "IMP_ENDPOINT": endpoint,
-                "IMP_LISTEN": endpoint, "IMP_CONFIG_DIR": str(Path(args.config_dir).resolve()),
+                "IMP_LISTEN": f"{scheme}/{f'[{bind}]' if ':' in bind else bind}:{args.port}",
+                "IMP_CONFIG_DIR": str(Path(args.config_dir).resolve()),
                 "IMP_RECORDINGS": str(Path(args.recordings).resolve())})
+    if getattr(args, "secure", False):
+        env.update({"IMP_SECRETS": str(secrets_dir(args)), "IMP_MTLS": "yes" if args.mtls else "no"})
+    env["IMP_INSECURE"] = "yes" if getattr(args, "insecure", False) else "no"
     if args.mode:
         env["IMP_MODE"] = args.mode
     if args.address:
@@ -73,6 +87,36 @@ def interpolation_env(args: argparse.Namespace) -> dict[str, str]:
     env["IMP_FRI_BIND"] = "0.0.0.0" if args.robot == "fri" else "127.0.0.1"
     env["IMP_FRI_GATEWAY"] = "127.0.0.1"
     return env
+
+
+def secrets_dir(args: argparse.Namespace) -> Path:
+    return Path(args.state_dir).resolve() / "secrets"
+
+
+def _secure(args: argparse.Namespace, env: dict[str, str], deployment) -> None:
+    """Refuse a real robot open to the network; with --secure, make the secrets and give each service its own."""
+    from services.router.config import RouterConfigError, check_exposure
+
+    try:
+        check_exposure([env["IMP_LISTEN"]], args.secure, args.robot, args.insecure)
+    except RouterConfigError as exc:
+        raise CliError(f"{exc} (impctl up --secure)") from None
+    if not args.secure:
+        return
+    from services.impctl.secrets import USERS, SecretsError, ensure_secrets
+
+    try:
+        secrets = ensure_secrets(secrets_dir(args), hosts=(args.bind,))
+    except SecretsError as exc:
+        raise CliError(str(exc)) from None
+    for name, spec in deployment.services.items():
+        if name in USERS:  # a service without a user of its own gets the viewer's rights (nothing it may send)
+            spec.environment.setdefault("IMP_CREDENTIALS", str(secrets.credentials(name)))
+    # This launcher's own session (health checks, the status line) only watches.
+    os.environ["IMP_CREDENTIALS"] = str(secrets.credentials("viewer"))
+    print(f"impctl up: secured (TLS at {env['IMP_ENDPOINT']}, a user per service, access control"
+          f"{', mutual TLS' if args.mtls else ''}); as an operator: IMP_CREDENTIALS={secrets.credentials('operator')} "
+          f"impctl --endpoint {env['IMP_ENDPOINT']} status", file=sys.stderr, flush=True)
 
 
 def _robot_config(args: argparse.Namespace):
@@ -125,6 +169,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     if port_in_use(args.port):
         raise CliError(f"port {args.port} on 127.0.0.1 is already in use (another stack or zenoh router?): stop it, "
                        f"or choose another port with --port")
+    _secure(args, env, deployment)
     if args.detach:
         return _detach(args, state_dir)
     mode = args.mode or robot_config.gateway.mode
@@ -147,6 +192,8 @@ def _detach(args: argparse.Namespace, state_dir: Path) -> int:
             argv += [flag, str(value)]
     for profile in args.profile:
         argv += ["--profile", profile]
+    argv += ["--bind", args.bind] + [flag for flag, on in (("--secure", args.secure), ("--mtls", args.mtls),
+                                                         ("--insecure", args.insecure)) if on]
     (state_dir / "up.json").unlink(missing_ok=True)
     with open(state_dir / "up.log", "w") as log:
         proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
