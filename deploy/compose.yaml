@@ -21,6 +21,7 @@
 #   IMP_FRI_PORT    the FRI gateway's UDP port (default 30200)
 #   IMP_FRI_BIND    the address the FRI gateway (and fri-mock) bind (default 0.0.0.0)
 #   IMP_FRI_GATEWAY where fri-mock sends (default gateway, the service's name)
+#   IMP_SESSION_ID  the recording's session id: a restarted recorder continues it in the next part (default: a new one)
 #   IMP_SECRETS     a secrets folder (`impctl up --secure` makes one): the router then runs secured (TLS, users, access
 #                   control, deploy/zenoh-router-secure.json5); each service needs IMP_CREDENTIALS (default: not secured)
 #   IMP_MTLS        yes: the secured router also asks every client for a certificate (default no)
@@ -64,7 +65,7 @@ services:
     <<: *service
     command: ["python", "-m", "services.recorder", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
-              "--out", "${IMP_RECORDINGS:-/recordings}"]
+              "--out", "${IMP_RECORDINGS:-/recordings}", "--session-id", "${IMP_SESSION_ID:-}"]
     volumes:
       - ../recordings:/recordings
     depends_on:

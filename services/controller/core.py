@@ -266,7 +266,13 @@ class ImpedanceController:
         twist = None if ref.twist_base is None else _vec(ref.twist_base)
         out = self.law.compute(q, dq, self._ref_filter.position_m, self._ref_filter.quat_wxyz, twist,
                                wrench_base, qn, gains)
-        guarded = self.guard.apply(out.tau_nm, p.torque_rate_limit_nm_s, dt, out.tau_gravity_nm)
+        if state.holding:
+            # The gateway holds the arm with its own torque: the next command ramps from what it applies.
+            applied = _vec(state.tau_commanded_nm)
+            self.guard.reset(applied if out.tau_gravity_nm is None else applied - out.tau_gravity_nm)
+        # One sample's rate budget: after an outage the measured dt is long, but the new torque applies at once.
+        rate_dt = min(dt, state.sample_time_s) if state.sample_time_s > 0.0 else dt
+        guarded = self.guard.apply(out.tau_nm, p.torque_rate_limit_nm_s, rate_dt, out.tau_gravity_nm)
         if guarded.non_finite:
             events.append(Event(level="error", code="non_finite_torque", seq=state.seq, stamp_ns=state.stamp_ns,
                                 source=SOURCE, message="the law gave a non-finite torque; ramping to zero"))

@@ -78,6 +78,10 @@ def interpolation_env(args: argparse.Namespace) -> dict[str, str]:
     if getattr(args, "secure", False):
         env.update({"IMP_SECRETS": str(secrets_dir(args)), "IMP_MTLS": "yes" if args.mtls else "no"})
     env["IMP_INSECURE"] = "yes" if getattr(args, "insecure", False) else "no"
+    # One recording session for the whole launch: a recorder restarted by its policy continues it in the next part.
+    from services.recorder.naming import new_session_id
+
+    env.setdefault("IMP_SESSION_ID", new_session_id(args.name))
     if args.mode:
         env["IMP_MODE"] = args.mode
     if args.address:

@@ -22,7 +22,8 @@ def _extra(parser):
     parser.add_argument("--key", action="append", metavar="EXPR",
                         help="key expression to record (repeatable; overrides [recorder] key_exprs; {prefix} = <ns>/<robot>)")
     parser.add_argument("--prefix", help="root the recorded keys are relative to (default <ns>/<robot>)")
-    parser.add_argument("--session-id", help="session id in the file names (default: <robot>-<6 hex digits>)")
+    parser.add_argument("--session-id", help="session id in the file names (default: <robot>-<6 hex digits>); files of "
+                        "that session already in --out are continued with the next part")
     parser.add_argument("--split-size-mb", type=float, help="start a new file after this many MB")
     parser.add_argument("--split-duration", type=float, metavar="S", help="start a new file after S seconds")
     parser.add_argument("--paused", action="store_true", help="wait for `impctl record start` before recording")
@@ -47,7 +48,7 @@ def _build(bus, config, args, stop: threading.Event):
     key_exprs = None
     if args.key:
         key_exprs = [e.replace("{prefix}", f"{config.ns}/{config.robot}") for e in args.key]
-    return RecorderNode(bus, config, directory=args.out, session_id=args.session_id, config_file=args.config,
+    return RecorderNode(bus, config, directory=args.out, session_id=args.session_id or None, config_file=args.config,
                         key_exprs=key_exprs, prefix=args.prefix, record=not args.paused,
                         on_stop_request=stop.set if args.exit_on_stop else None)
 

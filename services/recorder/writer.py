@@ -27,7 +27,7 @@ from common.config import StackConfig
 from services.recorder.foxglove import SCENE_TOPIC, TRANSFORMS_TOPIC, ArmScene
 from services.recorder.keys import canonical_key, message_type, relative_key
 from services.recorder.metadata import SESSION_METADATA, SUMMARY_METADATA, session_metadata
-from services.recorder.naming import check_session_id, new_session_id, recording_path
+from services.recorder.naming import check_session_id, last_part, new_session_id, recording_path
 from services.recorder.schemas import MESSAGE_ENCODING, SCHEMA_ENCODING, foxglove_schema, message_schema
 from services.recorder.stats import SessionStats, read_header
 
@@ -152,6 +152,9 @@ class SessionRecorder:
         self.file: RecordingFile | None = None
         self.session_started_ns: int | None = None
         self.part = -1
+        if session_id and (earlier := last_part(self.directory, self.session_id)) is not None:
+            # Restarted (after a crash, by a restart policy): the session goes on in its next part.
+            self.session_started_ns, self.part = earlier
         self._file_started_ns = 0
         self._last_flush_ns = 0
         self._arm: ArmScene | None = None
