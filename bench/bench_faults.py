@@ -41,8 +41,9 @@ SERVICES = ("recorder", "gateway", "controller", "trajectory", "ft_estimator")
 RATE_LIMIT_NM_S = 1000.0
 """The controller's default torque-rate limit ([controller] torque_rate_limit_nm_s)."""
 REALTIME_RATE_HZ = 250.0
-WRENCH_BASE = (0.0, 0.0, -10.0, 0.0, 0.0, 0.0)
-"""[N, N m] pushed at the tool while the router is killed."""
+PUSH_BASE = (0.0, 20.0, 0.0, 0.0, 0.0, 0.0)
+"""[N, N m] a push the simulation holds at the TCP while the router is killed: the controller's spring holds
+against it, so the overlay torque is far from zero when the control path breaks."""
 
 
 class Launch:
@@ -230,7 +231,7 @@ def torque_steps(paths: list[str]) -> dict:
     import numpy as np
     from mcap.reader import make_reader
 
-    worst = {"controlled": 0.0, "hold_start": 0.0, "resume": 0.0, "max_overlay": 0.0, "resumes": 0}
+    worst = {"controlled": 0.0, "hold_start": 0.0, "held": 0.0, "resume": 0.0, "max_overlay": 0.0, "resumes": 0}
     for path in paths:
         by_seq = {}
         with open(path, "rb") as f:
@@ -245,10 +246,9 @@ def torque_steps(paths: list[str]) -> dict:
             (tau_a, hold_a), (tau_b, hold_b) = by_seq[a], by_seq[b]
             step = float(np.abs(tau_b - tau_a).max())
             kind = "resume" if hold_a and not hold_b else "hold_start" if hold_b and not hold_a else \
-                "controlled" if not hold_b else None
-            if kind:
-                worst[kind] = max(worst[kind], step)
-                worst["resumes"] += kind == "resume"
+                "controlled" if not hold_b else "held"
+            worst[kind] = max(worst[kind], step)
+            worst["resumes"] += kind == "resume"
             worst["max_overlay"] = max(worst["max_overlay"], float(np.abs(tau_b).max()))
     return worst
 
@@ -270,8 +270,7 @@ def router_and_recorder_kill(workdir: Path, mode: str = "lockstep") -> dict:
             os.environ["IMP_CREDENTIALS"] = str(workdir / "state" / "secrets" / "credentials" / "operator.toml")
         bus, _ = _open_bus(endpoint, 10)
         states = States(bus, "lab/iiwa/robot/state")
-        # A commanded wrench, so that the overlay torque is far from zero when the control path breaks.
-        bus.session.put("lab/iiwa/controller/wrench", json.dumps({"wrench": list(WRENCH_BASE)}).encode())
+        bus.session.put("lab/iiwa/sim/perturb", json.dumps({"wrench": list(PUSH_BASE), "body": "tcp"}).encode())
         time.sleep(3.0)
         seq_at_kill = states.last_seq()
         n_events = len(launch.events)
@@ -324,9 +323,9 @@ def print_report(r: dict) -> None:
           f"{r['holding_seen_after_outage']}; longest wait between recorded states {r['recording']['longest_state_wait_s']} s")
     t = r["torque_steps_nm"]
     print(f"commanded torque (largest overlay {t['max_overlay']:.2f} N m): largest change between consecutive steps "
-          f"{t['controlled']:.4f} N m under control, {t['hold_start']:.4f} N m where a hold began, {t['resume']:.4f} N m "
-          f"where control resumed ({t['resumes']} resumes); the controller's rate limit is {r['rate_limit_step_nm']:.4f} "
-          f"N m per step")
+          f"{t['controlled']:.4f} N m under control, {t['hold_start']:.4f} N m where a hold began, {t['held']:.4f} N m "
+          f"while held, {t['resume']:.4f} N m where control resumed ({t['resumes']} resumes); the controller's rate "
+          f"limit is {r['rate_limit_step_nm']:.4f} N m per step")
     print(f"recorder SIGKILL -> restarted after {r['recorder_restart_s']:.2f} s, token back after "
           f"{r['recorder_back_s']} s; control went on: {r['resumed_after_recorder']}")
     for p in r["recording"]["parts"]:

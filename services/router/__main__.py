@@ -9,6 +9,7 @@ authentication refuses to start unless ``--insecure``.
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
@@ -32,6 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", help="zenoh router config file (JSON5)")
     parser.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                         help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 or tls/127.0.0.1:7447 (repeatable)")
+    parser.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                        help="another router to connect to, e.g. the robot host's (repeatable)")
     parser.add_argument("--secrets", default="", metavar="DIR",
                         help="run the secured router with the CA, certificate and users of DIR (empty: not secured)")
     parser.add_argument("--mtls", nargs="?", const=True, default=False, type=_yes, metavar="yes|no",
@@ -45,6 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     zenoh.init_log_from_env_or("error")
     try:
         config = build(args.config, args.listen, args.secrets or None, mtls=args.mtls, robot=args.robot)
+        if args.connect:
+            config.insert_json5("connect/endpoints", json.dumps(args.connect))
         check_exposure(listen_endpoints(config), authenticated(config), args.robot, args.insecure)
     except RouterConfigError as exc:
         print(f"router: {exc}", file=sys.stderr, flush=True)

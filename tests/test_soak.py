@@ -1,0 +1,31 @@
+"""A short soak under ``impctl up`` (bench/bench_soak.py runs it for minutes and prints the figures): lockstep at
+full speed and realtime at 1 kHz with every service and the recorder. Lockstep records no gap on any key; no
+process's resident memory grows 10 % after the warm-up; no process opens more file descriptors."""
+
+from __future__ import annotations
+
+import pytest
+
+from bench.bench_soak import RSS_GROWTH_LIMIT, soak
+
+SECONDS = {"lockstep": 35.0, "realtime": 25.0}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_soak(tmp_path, mode):
+    r = soak(tmp_path, mode, SECONDS[mode], sample_s=1.0)
+    assert r["up_exit_code"] == 0 and not r["restarts"], r["restarts"]
+    assert set(r["processes"]) == {"router", "recorder", "gateway", "controller", "trajectory", "ft_estimator"}
+    for name, p in r["processes"].items():
+        assert p["rss_growth"] is not None and p["rss_growth"] < RSS_GROWTH_LIMIT, (name, p)
+        assert p["fds_end"] <= p["fds_start"], (name, p)
+    keys = r["keys"]
+    assert keys["robot/state"]["messages"] > 1000
+    if mode == "lockstep":
+        assert {k: v["gaps"] for k, v in keys.items() if v["gaps"]} == {}
+    else:
+        # The gateway's own outputs are reliable whatever the commands do (late commands are counted, not lost).
+        assert keys["robot/state"]["gaps"] == 0 and keys["sim/truth"]["gaps"] == 0, keys
+        assert sum(r["cycles"].values()) > 1000
+    assert r["recording_mb_per_min"] > 0.1
