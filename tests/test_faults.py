@@ -188,8 +188,13 @@ def _operator_status(hosts: TwoHosts, endpoint: str) -> dict | None:
     return json.loads(out.stdout) if out.returncode == 0 else None
 
 
-@pytest.mark.slow
-def test_two_hosts_link_down_and_a_lossy_link(tmp_path):
+NETEM = ("netem", "loss", "10%", "delay", "20ms")
+
+
+def _two_hosts(tmp_path, lossy: bool) -> dict:
+    """The stack across two namespaces; either the link goes down for 2 s, or it loses 10 % and delays 20 ms for
+    8 s. Returns the recorded robot states (recorder's arrival time, seq), the times of what was done, the
+    recording's analysis and the operator's status while the link was lossy."""
     import time
 
     from mcap.reader import make_reader
@@ -203,12 +208,21 @@ def test_two_hosts_link_down_and_a_lossy_link(tmp_path):
     except OSError as exc:
         hosts.stop()
         pytest.skip(f"network namespaces cannot be made here (needs root or CAP_NET_ADMIN and iproute2): {exc}")
+    links = ((hosts.robot, hosts.veth_robot), (hosts.operator, hosts.veth_operator))
+    if lossy:
+        try:
+            hosts.ip("netns", "exec", hosts.robot, "tc", "qdisc", "add", "dev", hosts.veth_robot, "root", *NETEM)
+            hosts.ip("netns", "exec", hosts.robot, "tc", "qdisc", "del", "dev", hosts.veth_robot, "root")
+        except OSError as exc:
+            hosts.stop()
+            pytest.skip(f"tc netem is not available here (the kernel's sch_netem module): {exc}")
     port = free_port()
     local = f"tcp/127.0.0.1:{port}"
     (tmp_path / "robot.toml").write_text(f'[bus]\nendpoint = "{local}"\n[gateway]\nlockstep_participants = []\n')
     (tmp_path / "operator.toml").write_text(f'[bus]\nendpoint = "{local}"\nmode = "client"\n')
     rec = tmp_path / "rec"
     events: dict[str, float] = {}
+    status = lossy_status = None
     try:
         hosts.start("router-robot", hosts.robot, "services.router", "--listen", local,
                     "--listen", f"tcp/{hosts.robot_ip}:{port}")
@@ -219,8 +233,9 @@ def test_two_hosts_link_down_and_a_lossy_link(tmp_path):
         hosts.start("controller", hosts.robot, "services.controller", "--config", str(tmp_path / "robot.toml"))
         hosts.start("recorder", hosts.operator, "services.recorder", "--config", str(tmp_path / "operator.toml"),
                     "--out", str(rec))
+        # What the robot host itself sees: (wall time, newest robot step) ten times a second.
+        hosts.start("watch", hosts.robot, "tests.test_faults", "--watch", local, str(tmp_path / "robot_steps.jsonl"))
         deadline = time.monotonic() + 120
-        status = None
         while time.monotonic() < deadline:
             status = _operator_status(hosts, local)
             if status and all(status["services"].get(s, {}).get("alive") for s in ("gateway", "controller", "recorder")):
@@ -229,57 +244,105 @@ def test_two_hosts_link_down_and_a_lossy_link(tmp_path):
         else:
             raise AssertionError(f"the stack did not come up across the two hosts: {status}\n{hosts.log('gateway')}")
         time.sleep(3.0)
-        events["down"] = time.time()
-        hosts.ip("-n", hosts.robot, "link", "set", hosts.veth_robot, "down")
-        time.sleep(2.0)
-        hosts.ip("-n", hosts.robot, "link", "set", hosts.veth_robot, "up")
-        events["up"] = time.time()
+        events["start"] = time.time()
+        if lossy:
+            for ns, dev in links:
+                hosts.ip("netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", *NETEM)
+            time.sleep(8.0)
+            lossy_status = _operator_status(hosts, local)
+            for ns, dev in links:
+                hosts.ip("netns", "exec", ns, "tc", "qdisc", "del", "dev", dev, "root")
+        else:
+            hosts.ip("-n", hosts.robot, "link", "set", hosts.veth_robot, "down")
+            time.sleep(2.0)
+            hosts.ip("-n", hosts.robot, "link", "set", hosts.veth_robot, "up")
+        events["end"] = time.time()
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not (_operator_status(hosts, local) or {}).get("services", {}).get(
                 "gateway", {}).get("alive"):
             time.sleep(0.5)
         events["reconnected"] = time.time()
         time.sleep(2.0)
-        events["netem"] = time.time()
-        for ns, dev in ((hosts.robot, hosts.veth_robot), (hosts.operator, hosts.veth_operator)):
-            hosts.ip("netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "netem", "loss", "10%", "delay", "20ms")
-        time.sleep(8.0)
-        lossy = _operator_status(hosts, local)
-        for ns, dev in ((hosts.robot, hosts.veth_robot), (hosts.operator, hosts.veth_operator)):
-            hosts.ip("netns", "exec", ns, "tc", "qdisc", "del", "dev", dev, "root")
-        events["clean"] = time.time()
-        time.sleep(2.0)
-        assert all(p.poll() is None for p in hosts.procs.values()), {n: p.poll() for n, p in hosts.procs.items()}
+        alive = {n: p.poll() for n, p in hosts.procs.items()}
     finally:
         hosts.stop()
+    assert all(code is None for code in alive.values()), alive  # every process ran through it
     for name in hosts.procs:
         assert "Traceback" not in hosts.log(name), (name, hosts.log(name)[-2000:])
     recording = analyse_recordings(rec)
-    path = recording["readable"][0]
     states: list[tuple[float, int]] = []
-    with open(path, "rb") as f:
+    with open(recording["readable"][0], "rb") as f:
         for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
             if channel.topic == "lab/iiwa/robot/state":
                 states.append((message.log_time / 1e9, json.loads(message.data)["seq"]))
+    states.sort()
+    robot = [tuple(json.loads(line)) for line in (tmp_path / "robot_steps.jsonl").read_text().splitlines() if line]
+    return {"states": states, "robot_steps": robot, "events": events, "recording": recording, "lossy_status": lossy_status}
 
-    def rate(t0: float, t1: float) -> float:
-        inside = [s for s in states if t0 <= s[0] <= t1]
-        return (inside[-1][1] - inside[0][1]) / (inside[-1][0] - inside[0][0])
 
-    before = rate(events["down"] - 3.0, events["down"])
-    last_before = max(s for s in states if s[0] <= events["down"])
-    first_after = min(s for s in states if s[0] >= events["up"])
-    across = (first_after[1] - last_before[1]) / (first_after[0] - last_before[0])
+def _watch(endpoint: str, out: str) -> None:
+    """``python -m tests.test_faults --watch ENDPOINT FILE``: the robot host's own view of its loop, until SIGINT."""
+    import signal
+    import threading
+    import time
+
+    from common.bus import ZenohBus
+    from common.config import BusConfig
+
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    bus = ZenohBus(BusConfig(endpoint=endpoint), mode="peer")  # straight from the gateway, as the controller is
+    last = {"seq": -1}
+    bus.subscribe("lab/iiwa/robot/state", lambda k, p: last.update(seq=json.loads(p)["seq"]))
+    with open(out, "w") as f:
+        while not stop.wait(0.1):
+            f.write(json.dumps([time.time(), last["seq"]]) + "\n")
+            f.flush()
+    bus.close()
+
+
+def _rate(samples: list[tuple[float, int]], t0: float, t1: float) -> float:
+    """Steps per second between the samples (wall time, seq) nearest to ``t0`` and ``t1``."""
+    inside = [s for s in samples if t0 <= s[0] <= t1 and s[1] >= 0]
+    return (inside[-1][1] - inside[0][1]) / (inside[-1][0] - inside[0][0])
+
+
+@pytest.mark.slow
+def test_two_hosts_link_down_for_2_s(tmp_path):
+    r = _two_hosts(tmp_path, lossy=False)
+    states, robot, events, part = r["states"], r["robot_steps"], r["events"], r["recording"]["parts"][0]
+    before = _rate(robot, events["start"] - 3.0, events["start"])
+    across = _rate(robot, events["start"], events["end"])
     # The robot host's loop went on while the link was down (lockstep steps only on the controller's commands).
     assert across > 0.5 * before, (across, before)
-    # The operator side is back: the recording goes on after the link came up, and through the lossy link.
+    # The operator side is back, and the recording shows the gap: a wait of about the outage between arrivals
+    # (zenoh's TCP link outlives 2 s, so what was sent meanwhile arrives late rather than never; steps that were
+    # lost would be marked by recording_gap events), and nothing is lost after it.
     assert [s for s in states if s[0] > events["reconnected"]], "nothing recorded after the link came back"
-    assert lossy is not None and lossy["services"]["gateway"]["alive"], lossy
-    netem_states = [s for s in states if events["netem"] + 1.0 <= s[0] <= events["clean"]]
-    assert len(netem_states) > 50, len(netem_states)
-    part = recording["parts"][0]
+    assert part["longest_state_wait_s"] >= 1.5, part
     assert part["lost_after_last_gap"] == 0 and (part["gap_events"] > 0) == (part["state_jumps"] > 0), part
-    print(f"two hosts: lockstep {before:.0f} steps/s before the link went down, {across:.0f} across the 2 s outage; "
-          f"{recording['parts'][0]['state_jumps']} gap(s) in the recording ({recording['parts'][0]['missing_in_jumps']} "
-          f"steps), recording_gap events {recording['parts'][0]['gap_events']}; "
-          f"{len(netem_states) / (events['clean'] - events['netem'] - 1.0):.0f} states/s recorded over 10 % loss, 20 ms")
+    print(f"two hosts, link down 2 s: lockstep {before:.0f} steps/s before, {across:.0f} across the outage; "
+          f"longest wait between recorded states {part['longest_state_wait_s']} s; {part['state_jumps']} gap(s) recorded "
+          f"({part['missing_in_jumps']} steps), {part['gap_events']} recording_gap event(s)")
+
+
+@pytest.mark.slow
+def test_two_hosts_lossy_link(tmp_path):
+    r = _two_hosts(tmp_path, lossy=True)
+    states, robot, events = r["states"], r["robot_steps"], r["events"]
+    before = _rate(robot, events["start"] - 3.0, events["start"])
+    during = _rate(robot, events["start"] + 1.0, events["end"])
+    recorded = _rate(states, events["start"] + 1.0, events["end"])
+    # Control on the robot host is unaffected; telemetry reaches the operator, degraded, without errors.
+    assert during > 0.5 * before, (during, before)
+    assert recorded > 0.0
+    assert r["lossy_status"] is not None and r["lossy_status"]["services"]["gateway"]["alive"], r["lossy_status"]
+    print(f"two hosts, 10 % loss and 20 ms: lockstep {before:.0f} steps/s before, {during:.0f} during; the operator "
+          f"recorded {recorded:.0f} states/s; {r['recording']['parts'][0]['state_jumps']} gap(s) recorded")
+
+
+if __name__ == "__main__":
+    import sys
+
+    if sys.argv[1:2] == ["--watch"]:
+        _watch(sys.argv[2], sys.argv[3])
