@@ -5,6 +5,8 @@ Lockstep in the default layout: every service reconnects, the session resumes, t
 recoverable and the restarted recorder continues the session in its next part. Realtime, secured (every sample
 through the router, at 250 Hz): the gateway holds while the router is gone, the recorder marks the gap with
 ``recording_gap`` and loses nothing after it, and control resumes without a torque step beyond the rate limit.
+Two hosts (network namespaces made and removed here, skipped where that is not permitted): the link down for
+2 s leaves the robot host's loop running; over 10 % loss and 20 ms delay too (skipped without tc netem).
 """
 
 from __future__ import annotations
