@@ -65,7 +65,7 @@ services:
     <<: *service
     command: ["python", "-m", "services.recorder", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
-              "--out", "${IMP_RECORDINGS:-/recordings}", "--session-id", "${IMP_SESSION_ID:-}"]
+              "--out", "${IMP_RECORDINGS:-/recordings}", "--session-id", "${IMP_SESSION_ID:-}", "--mode", "${IMP_MODE:-config}"]
     volumes:
       - ../recordings:/recordings
     depends_on:
