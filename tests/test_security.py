@@ -317,3 +317,37 @@ def test_up_refuses_a_real_robot_open_to_the_network_without_authentication(tmp_
     assert out.returncode == 1 and len(lines) == 1, out.stderr
     assert "refusing to serve a real robot on tcp/0.0.0.0" in lines[0] and "--insecure" in lines[0]
     assert not (tmp_path / "state" / "up.json").exists()  # nothing was started
+
+
+@pytest.mark.slow
+def test_mutual_tls_refuses_a_client_without_a_trusted_certificate(tmp_path, secrets_dir):
+    from common.bus.credentials import Credentials
+
+    stack = Stack(tmp_path)
+    stack.endpoint = f"tls/127.0.0.1:{stack.port}"
+    stack.start("router", "--secrets", str(secrets_dir.directory), "--mtls")
+    other = ensure_secrets(tmp_path / "other")
+    users = read_users(secrets_dir.users_file)
+    ca = str(secrets_dir.ca)
+    try:
+        with_cert = load_file(secrets_dir.credentials("viewer"))
+        no_cert = Credentials("viewer", users["viewer"], ca, origin="test")
+        foreign = Credentials("viewer", users["viewer"], ca, str(other.directory / "certs" / "viewer.pem"),
+                              str(other.directory / "certs" / "viewer.key"), origin="test")
+        import common.bus.zenoh_bus as zb
+
+        for creds, ok in ((with_cert, True), (no_cert, False), (foreign, False)):
+            old = zb.from_environment
+            zb.from_environment = lambda creds=creds: creds
+            try:
+                bus = ZenohBus(BusConfig(endpoint=stack.endpoint), mode="client")
+                bus.close()
+                opened = True
+            except BusError as exc:
+                opened = False
+                assert len(str(exc).splitlines()) == 1 and stack.endpoint in str(exc), str(exc)
+            finally:
+                zb.from_environment = old
+            assert opened == ok, (creds.cert, ok)
+    finally:
+        stack.stop()

@@ -64,7 +64,8 @@ def apply_credentials(config: zenoh.Config, credentials: Credentials) -> None:
     if credentials.ca is not None:
         tls["root_ca_certificate"] = credentials.ca
     if credentials.cert is not None:
-        tls.update(connect_certificate=credentials.cert, connect_private_key=credentials.key)
+        # A zenoh client presents its certificate only with enable_mtls on its side too.
+        tls.update(connect_certificate=credentials.cert, connect_private_key=credentials.key, enable_mtls=True)
     for name, value in tls.items():
         config.insert_json5(f"transport/link/tls/{name}", json.dumps(value))
 

@@ -204,7 +204,8 @@ def ensure_secrets(directory: str | Path, hosts: tuple[str, ...] = ()) -> Secret
                           "transport": {"auth": {"usrpwd": {"user": user, "password": users[user]}},
                                         "link": {"tls": {"root_ca_certificate": str(s.ca),
                                                          "connect_certificate": str(cert_path),
-                                                         "connect_private_key": str(cert_path.with_suffix(".key"))}}}}
+                                                         "connect_private_key": str(cert_path.with_suffix(".key")),
+                                                         "enable_mtls": True}}}}
                 _write_private(s.zenoh_config(user), json.dumps(client, indent=2).encode())
     except OSError as exc:
         raise SecretsError(f"{directory}: cannot write the secrets: {exc.strerror or exc}") from None
