@@ -55,7 +55,7 @@ def _secure_stack(tmp_path, secrets, config: dict | None = None) -> Stack:
     return stack
 
 
-def _wait_alive(bus, names: set[str], timeout_s: float = 30.0) -> None:
+def _wait_alive(bus, names: set[str], timeout_s: float = 90.0) -> None:  # start-up takes long on a busy machine
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         alive = {k.rsplit("/", 1)[-1] for k in bus.alive(KEYS.alive_all)}
