@@ -29,6 +29,11 @@
 #   IMP_FRI_PORT    the FRI gateway's UDP port (default 30200)
 #   IMP_FRI_BIND    the address the FRI gateway (and fri-mock) bind (default 0.0.0.0)
 #   IMP_FRI_GATEWAY where fri-mock sends (default gateway, the service's name)
+#   IMP_SESSION_ID  the recording's session id: a restarted recorder continues it in the next part (default: a new one)
+#   IMP_SECRETS     a secrets folder (`impctl up --secure` makes one): the router then runs secured (TLS, users, access
+#                   control, deploy/zenoh-router-secure.json5); each service needs IMP_CREDENTIALS (default: not secured)
+#   IMP_MTLS        yes: the secured router also asks every client for a certificate (default no)
+#   IMP_INSECURE    yes: let a real robot's router (IMP_ROBOT=fri) listen beyond loopback without authentication
 
 name: impedance-stack
 
@@ -56,7 +61,8 @@ services:
   router:
     <<: *service
     restart: unless-stopped
-    command: ["python", "-m", "services.router", "--listen", "${IMP_LISTEN:-tcp/0.0.0.0:7447}"]
+    command: ["python", "-m", "services.router", "--listen", "${IMP_LISTEN:-tcp/0.0.0.0:7447}", "--robot", "${IMP_ROBOT:-sim}",
+              "--secrets", "${IMP_SECRETS:-}", "--mtls", "${IMP_MTLS:-no}", "--insecure", "${IMP_INSECURE:-no}"]
     ports:
       - "127.0.0.1:${IMP_PORT:-7447}:7447"
     healthcheck:
@@ -67,7 +73,8 @@ services:
     <<: *service
     command: ["python", "-m", "services.recorder", "--config", "${IMP_CONFIG_DIR:-/app/deploy/robots}/${IMP_ROBOT:-sim}.toml",
               "--endpoint", "${IMP_ENDPOINT:-tcp/router:7447}", "--ns", "${IMP_NS:-lab}", "--robot", "${IMP_NAME:-iiwa}",
-              "--out", "${IMP_RECORDINGS:-/recordings}", "--bus-mode", "${IMP_BUS_MODE:-client}"]
+              "--out", "${IMP_RECORDINGS:-/recordings}", "--bus-mode", "${IMP_BUS_MODE:-client}",
+              "--session-id", "${IMP_SESSION_ID:-}", "--mode", "${IMP_MODE:-config}"]
     volumes:
       - ../recordings:/recordings
     depends_on:

@@ -165,7 +165,7 @@ class _Fanout:
 
 def refused(endpoint: str) -> bool:
     """True when a ``tcp/host:port`` endpoint refuses connections now (fails fast, before zenoh's timeout)."""
-    match = re.fullmatch(r"tcp/\[?([^\]]+?)\]?:(\d+)", endpoint.strip())
+    match = re.fullmatch(r"(?:tcp|tls)/\[?([^\]]+?)\]?:(\d+)", endpoint.strip())
     if not match:
         return False
     try:
@@ -220,8 +220,8 @@ class Robot:
             raise Unreachable(f"cannot reach the zenoh router at {endpoint} (connection refused): {START_HINT}")
         try:
             self.bus = _open_bus(endpoint, zenoh_config)
-        except BusError:
-            raise Unreachable(f"cannot reach the zenoh router at {endpoint}: {START_HINT}") from None
+        except BusError as exc:  # the router is there but refused us (credentials, TLS): the bus says why
+            raise Unreachable(str(exc)) from None
         self._samplers: dict[str, Sampler] = {}
         self._fanouts: dict[str, _Fanout] = {}
         self._publishers: dict[str, Any] = {}

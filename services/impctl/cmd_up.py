@@ -39,12 +39,21 @@ def register(command) -> None:
     p.add_argument("--fri-port", type=int, default=30200, help="UDP port of the FRI gateway (default: %(default)s)")
     p.add_argument("--without", action="append", default=[], metavar="SERVICE",
                    help="leave this service of the compose file out (and what waits for it does not wait)")
+    p.add_argument("--secure", action="store_true",
+                   help="run the secured router (TLS, a user and password per service and role, access control): "
+                        "makes a local CA, certificates and credentials under STATE_DIR/secrets/ when absent")
+    p.add_argument("--mtls", action="store_true", help="with --secure: also ask every process for its client certificate")
+    p.add_argument("--bind", default="127.0.0.1", metavar="IP",
+                   help="the address the router listens on (default: %(default)s, this machine only)")
+    p.add_argument("--insecure", action="store_true",
+                   help="let a real robot's router (--robot fri) listen beyond loopback without authentication")
 
     p = command("sim", cmd_sim, "`impctl up` for the simulated arm, without the recorder",
                 "The same launch as `impctl up --robot sim --without recorder --no-foxglove`: the router and the "
                 "control services of deploy/compose.yaml as local processes.", with_globals=False)
     _up_options(p)
-    p.set_defaults(robot="sim", address=None, fri_port=30200, without=[])
+    p.set_defaults(robot="sim", address=None, fri_port=30200, without=[], secure=False, mtls=False, bind="127.0.0.1",
+                   insecure=False)
 
     p = command("down", cmd_down, "stop a launch started with `impctl up --detach`", with_globals=False)
     p.add_argument("--state-dir", default=".impctl", metavar="DIR", help="the launch's state directory (default: %(default)s)")
@@ -86,12 +95,22 @@ def _up_options(p: argparse.ArgumentParser) -> None:
 
 def interpolation_env(args: argparse.Namespace) -> dict[str, str]:
     """The variables compose.yaml reads, set for a launch on this machine."""
-    endpoint = f"tcp/127.0.0.1:{args.port}"
+    scheme = "tls" if getattr(args, "secure", False) else "tcp"
+    endpoint = f"{scheme}/127.0.0.1:{args.port}"
+    bind = getattr(args, "bind", "127.0.0.1")
     env = dict(os.environ)
     env.update({"IMP_ROBOT": args.robot, "IMP_NS": args.ns, "IMP_NAME": args.name, "IMP_ENDPOINT": endpoint,
-                "IMP_LISTEN": endpoint, "IMP_CONFIG_DIR": str(Path(args.config_dir).resolve()),
+                "IMP_LISTEN": f"{scheme}/{f'[{bind}]' if ':' in bind else bind}:{args.port}",
+                "IMP_CONFIG_DIR": str(Path(args.config_dir).resolve()),
                 "IMP_RECORDINGS": str(Path(args.recordings).resolve())})
     env["IMP_LAYOUT"] = args.layout
+    if getattr(args, "secure", False):
+        env.update({"IMP_SECRETS": str(secrets_dir(args)), "IMP_MTLS": "yes" if args.mtls else "no"})
+    env["IMP_INSECURE"] = "yes" if getattr(args, "insecure", False) else "no"
+    # One recording session for the whole launch: a recorder restarted by its policy continues it in the next part.
+    from services.recorder.naming import new_session_id
+
+    env.setdefault("IMP_SESSION_ID", new_session_id(args.name))
     if args.mode:
         env["IMP_MODE"] = args.mode
     if args.address:
@@ -104,6 +123,41 @@ def interpolation_env(args: argparse.Namespace) -> dict[str, str]:
     env["IMP_FOXGLOVE_PORT"] = str(getattr(args, "foxglove_port", 8765))
     env["IMP_BUS_MODE"] = "peer"  # local processes share one loopback: peers talk directly
     return env
+
+
+def secrets_dir(args: argparse.Namespace) -> Path:
+    return Path(args.state_dir).resolve() / "secrets"
+
+
+def _secure(args: argparse.Namespace, env: dict[str, str], deployment) -> None:
+    """Refuse a real robot open to the network; with --secure, make the secrets and give each service its own."""
+    from services.router.config import RouterConfigError, check_exposure
+
+    try:
+        check_exposure([env["IMP_LISTEN"]], args.secure, args.robot, args.insecure)
+    except RouterConfigError as exc:
+        raise CliError(f"{exc} (impctl up --secure)") from None
+    if not args.secure:
+        return
+    from services.impctl.secrets import USERS, SecretsError, ensure_secrets
+
+    try:
+        secrets = ensure_secrets(secrets_dir(args), hosts=(args.bind,))
+    except SecretsError as exc:
+        raise CliError(str(exc)) from None
+    # The composed robot process (the compose service "gateway") runs the controller too: it is the user "robot".
+    # The Foxglove live view sets gains and sends goals for the person at it (on loopback): an operator.
+    users = {"gateway": "robot"} if getattr(args, "layout", "split") == "composed" else {}
+    users[FOXGLOVE_SERVICE] = "operator"
+    for name, spec in deployment.services.items():
+        user = users.get(name, name)
+        if user in USERS:  # a service without a user of its own gets the viewer's rights (nothing it may send)
+            spec.environment.setdefault("IMP_CREDENTIALS", str(secrets.credentials(user)))
+    # This launcher's own session (health checks, the status line) only watches.
+    os.environ["IMP_CREDENTIALS"] = str(secrets.credentials("viewer"))
+    print(f"impctl up: secured (TLS at {env['IMP_ENDPOINT']}, a user per service, access control"
+          f"{', mutual TLS' if args.mtls else ''}); as an operator: IMP_CREDENTIALS={secrets.credentials('operator')} "
+          f"impctl --endpoint {env['IMP_ENDPOINT']} status", file=sys.stderr, flush=True)
 
 
 def _robot_config(args: argparse.Namespace):
@@ -162,6 +216,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     if FOXGLOVE_SERVICE in deployment.services and port_in_use(args.foxglove_port):
         raise CliError(f"port {args.foxglove_port} on 127.0.0.1 is already in use (another Foxglove live view?): choose "
                        f"another with --foxglove-port, or leave the view out with --no-foxglove")
+    _secure(args, env, deployment)
     if args.detach:
         return _detach(args, state_dir)
     mode = args.mode or robot_config.gateway.mode
@@ -211,6 +266,8 @@ def _detach(args: argparse.Namespace, state_dir: Path) -> int:
             argv += [flag, str(value)]
     for profile in args.profile:
         argv += ["--profile", profile]
+    argv += ["--bind", args.bind] + [flag for flag, on in (("--secure", args.secure), ("--mtls", args.mtls),
+                                                         ("--insecure", args.insecure)) if on]
     (state_dir / "up.json").unlink(missing_ok=True)
     with open(state_dir / "up.log", "w") as log:
         proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
