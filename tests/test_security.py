@@ -262,7 +262,7 @@ def _readme_secure_session(state_dir, port: int) -> list[str]:
 
 @pytest.mark.slow
 def test_up_secure_runs_the_stack_and_the_readme_session_with_credentials(tmp_path):
-    from tests.test_up import STACK, _end_up, _env, _start_up
+    from tests.test_up import COMPOSED, STACK, _end_up, _env, _start_up
 
     port = free_port()
     endpoint = f"tls/127.0.0.1:{port}"
@@ -272,7 +272,7 @@ def test_up_secure_runs_the_stack_and_the_readme_session_with_credentials(tmp_pa
     bus = None
     try:
         ready = lines.wait_for("ready", timeout=150)
-        assert list(ready["pids"]) == list(STACK)
+        assert list(ready["pids"]) == list(COMPOSED)
         pids = list(ready["pids"].values())
         secrets = state_dir / "secrets"
         assert oct(secrets.stat().st_mode & 0o777) == "0o700"

@@ -25,7 +25,8 @@ from services.impctl.supervisor import Supervisor, UpOptions, launch_running, pr
 from tests.procs import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
-STACK = ("router", "recorder", "gateway", "controller", "trajectory", "ft_estimator")
+STACK = ("router", "recorder", "gateway")
+"""The default launch: the robot process (gateway) runs the controller, trajectory and FT estimator."""
 # Two services that print all the time (their output must be drained to the end) and know nothing of zenoh.
 CHATTY = """
 services:
@@ -128,7 +129,8 @@ def _pids(text: str) -> dict[str, int]:
 
 
 def _up_command(tmp_path: Path, *args: str) -> str:
-    return " ".join([sys.executable, "-m", "services.impctl", "up", "--state-dir", str(tmp_path / "state"), *args])
+    return " ".join([sys.executable, "-m", "services.impctl", "up", "--state-dir", str(tmp_path / "state"), "--no-foxglove",
+                     *args])
 
 
 @pytest.mark.slow
