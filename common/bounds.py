@@ -33,6 +33,10 @@ CONTROLLER_BOUNDS: dict[str, Bound] = {
     "torque_rate_limit_nm_s": Bound(1.0, 20000.0, "N m/s"),
     "error_clamp_translational_m": Bound(0.001, 1.0, "m"),
     "error_clamp_rotational_rad": Bound(0.01, 3.1416, "rad"),
+    "joint_limit_zone_rad": Bound(0.01, 1.0, "rad"),
+    "joint_limit_torque_fraction": Bound(0.0, 1.0, ""),
+    "joint_limit_damping_factor": Bound(0.0, 2.0, ""),
+    "saturation_event_s": Bound(0.0, 60.0, "s"),
 }
 
 #: Trajectory limits: a zero or negative limit is meaningless (rejected); above the maximum, saturated.

@@ -211,6 +211,16 @@ class ControllerParams(Section, kw_only=True):
     torque_rate_limit_nm_s: float = 1000.0
     error_clamp_translational_m: float = 0.1
     error_clamp_rotational_rad: float = 0.5
+    joint_limit_avoidance: bool = True
+    """A damped repulsive joint torque in the last ``joint_limit_zone_rad`` before each joint limit (joint space,
+    so it wins over the Cartesian task there; zero elsewhere)."""
+    joint_limit_zone_rad: float = 0.4
+    joint_limit_torque_fraction: float = 0.5
+    """Share of each joint's torque limit the barrier reaches at the limit (quadratic from the zone's edge)."""
+    joint_limit_damping_factor: float = 1.0
+    """1: critically damped against the barrier's stiffness and the joint's inertia."""
+    saturation_event_s: float = 0.5
+    """Error clamp, a joint at its limit or the torque limit engaged for this long [s] sends ``controller_saturated``."""
 
     def __post_init__(self) -> None:
         # TOML and code construct this directly: the same rejection rule as runtime updates.

@@ -124,6 +124,11 @@ class ControllerConfig(Message, kw_only=True):
     torque_rate_limit_nm_s: float | None = None
     error_clamp_translational_m: float | None = None
     error_clamp_rotational_rad: float | None = None
+    joint_limit_avoidance: bool | None = None
+    joint_limit_zone_rad: float | None = None
+    joint_limit_torque_fraction: float | None = None
+    joint_limit_damping_factor: float | None = None
+    saturation_event_s: float | None = None
 
 
 class ControllerStatus(Message, kw_only=True):
@@ -144,6 +149,14 @@ class ControllerStatus(Message, kw_only=True):
     torque_limited: bool
     tick_compute_us: float
     """Wall time of the law in this step [us]; the one field that is not deterministic."""
+    pose_error_true: Vec6 | None = None
+    """Measured minus filtered reference before the error clamp (``pose_error`` is after it)."""
+    error_clamped: bool = False
+    """The clamp shortened the pose error this step: the spring pulls with less than ``pose_error_true`` asks."""
+    tau_joint_limit_nm: JointVec | None = None
+    """The joint-limit barrier's torque this step, before the output guard (None: no joint in its zone)."""
+    saturated: bool = False
+    """A saturation (error clamp, joint limit, torque limit) has lasted ``saturation_event_s``; see ``events``."""
 
 
 class Perturbation(Message, kw_only=True):

@@ -26,7 +26,7 @@ from common.bounds import (
 )
 from common.codec import InvalidMessage, check_finite
 from common.config import ControllerParams
-from common.geometry import matrix_from_quat, quat_normalize
+from common.geometry import matrix_from_quat, orientation_error, quat_normalize
 from common.messages import (
     ControllerConfig,
     ControllerStatus,
@@ -39,8 +39,10 @@ from common.messages import (
 )
 from common.robot_model import TORQUE_LIMIT_NM
 from services.controller.filters import LowPass, PoseLowPass
+from services.controller.joint_limits import BarrierGains, JointLimitBarrier
 from services.controller.law import Gains, ImpedanceLaw
 from services.controller.safety import TorqueGuard
+from services.controller.saturation import SaturationWatch, saturation_causes
 
 SOURCE = "controller"
 Input = ControllerConfig | PoseReference | WrenchCommand
@@ -132,6 +134,8 @@ class ImpedanceController:
         self._wrench_filter = LowPass(np.zeros(6))
         self._ref_filter = PoseLowPass(np.zeros(3), np.array([1.0, 0, 0, 0]))
         self._nullspace_filter = LowPass(np.zeros(self.law.nv))
+        self.joint_limits = JointLimitBarrier(pin_model)
+        self.saturation = SaturationWatch(SOURCE)
 
     def restart(self) -> None:
         """The robot's clock started again (a restarted gateway): the next state is a new bumpless start.
@@ -142,6 +146,7 @@ class ImpedanceController:
         """
         self._started = False
         self._last_stamp_ns = None
+        self.saturation.reset()
         self._reference = None
         self._wrench = WrenchCommand(wrench=[0.0] * 6)
         self._wrench_filter.value[:] = 0.0
@@ -266,12 +271,23 @@ class ImpedanceController:
         twist = None if ref.twist_base is None else _vec(ref.twist_base)
         out = self.law.compute(q, dq, self._ref_filter.position_m, self._ref_filter.quat_wxyz, twist,
                                wrench_base, qn, gains)
-        guarded = self.guard.apply(out.tau_nm, p.torque_rate_limit_nm_s, dt, out.tau_gravity_nm)
+        barrier_gains = BarrierGains(p.joint_limit_zone_rad, p.joint_limit_torque_fraction,
+                                     p.joint_limit_damping_factor) if p.joint_limit_avoidance else None
+        barrier = self.joint_limits(q, dq, barrier_gains)
+        tau_law = out.tau_nm + barrier.tau_nm if barrier.active else out.tau_nm
+        guarded = self.guard.apply(tau_law, p.torque_rate_limit_nm_s, dt, out.tau_gravity_nm)
         if guarded.non_finite:
             events.append(Event(level="error", code="non_finite_torque", seq=state.seq, stamp_ns=state.stamp_ns,
                                 source=SOURCE, message="the law gave a non-finite torque; ramping to zero"))
         tau = guarded.tau_nm.tolist()
         header = {"seq": state.seq, "stamp_ns": state.stamp_ns, "source": SOURCE}
+        # Saturation: the true (unclamped) error, and one event when a saturation lasts (see saturation.py).
+        error_true = np.concatenate((out.position_tcp_base_m - self._ref_filter.position_m,
+                                     orientation_error(out.quat_tcp_base_wxyz, self._ref_filter.quat_wxyz)))
+        causes = saturation_causes(error_true, p.error_clamp_translational_m, p.error_clamp_rotational_rad,
+                                   self.joint_limits.joints_at_limit(q, barrier_gains), guarded.tau_nm,
+                                   self.guard.torque_limit_nm)
+        events += self.saturation.update(causes, p.saturation_event_s, state.seq, state.stamp_ns)
         command = JointTorqueCommand(tau_nm=tau, **header)
         status = ControllerStatus(
             pose_error=out.pose_error.tolist(),
@@ -284,6 +300,10 @@ class ImpedanceController:
             rate_limited=guarded.rate_limited,
             torque_limited=guarded.torque_limited,
             tick_compute_us=0.0,
+            pose_error_true=error_true.tolist(),
+            error_clamped=any(kind == "error_clamp" for kind, _ in causes),
+            tau_joint_limit_nm=barrier.tau_nm.tolist() if barrier.active else None,
+            saturated=self.saturation.saturated,
             **header,
         )
         return StepResult(command, status, events)
