@@ -302,4 +302,7 @@ def summarize_status(count: int, first: tuple[float, bytes] | None, last: tuple[
         "rate_limited": s.rate_limited,
         "torque_limited": s.torque_limited,
         "tick_compute_us": s.tick_compute_us,
+        "pose_error_true": s.pose_error_true,
+        "error_clamped": s.error_clamped,
+        "saturated": s.saturated,
     }

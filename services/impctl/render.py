@@ -68,6 +68,11 @@ def status_table(data: dict[str, Any]) -> str:
             f"nullspace {ctrl['stiffness_nullspace_effective']:.1f} N m/rad",
             f"{'':<12}damping   {vec(d[:3], '{:.1f}')} N s/m  {vec(d[3:], '{:.2f}')} N m s/rad",
         ]
+        if ctrl.get("pose_error_true") is not None:
+            true = ctrl["pose_error_true"]
+            flags = ("  CLAMPED" if ctrl["error_clamped"] else "") + ("  SATURATED (see events)" if ctrl["saturated"] else "")
+            lines.append(f"{'':<12}true error {math.hypot(*true[:3]) * 1e3:.2f} mm  "
+                         f"{math.degrees(math.hypot(*true[3:])):.2f} deg{flags}")
     config = data["config"]
     if config is None:
         lines.append(f"{'config':<12}no answer on controller/config")
