@@ -6,6 +6,7 @@ whole input is rejected; above the maximum a finite value is saturated to it, wi
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 
@@ -83,6 +84,9 @@ WRENCH_TORQUE_MAX_NM = 15.0
 #: Perturbations may be larger than commands (they stand for a person or the environment).
 PERTURB_FORCE_MAX_N = 200.0
 PERTURB_TORQUE_MAX_NM = 50.0
+#: Where a perturbation acts, from its body's origin [m], and how long it may last [s]: saturated beyond.
+PERTURB_POINT_MAX_M = 1.0
+PERTURB_DURATION_MAX_S = 3600.0
 
 #: Reference positions are saturated into a sphere about the shoulder (joint 2) [m].
 WORKSPACE_CENTRE_BASE_M = (0.0, 0.0, 0.36)
@@ -109,6 +113,24 @@ def saturate(name: str, value: float | list[float], bound: Bound, warnings: list
             v = bound.maximum
         out.append(float(v))
     return out if isinstance(value, list) else out[0]
+
+
+def norm(values) -> float:
+    """Euclidean norm of finite ``values`` that never overflows on the way (``math.hypot`` scales); inf only when
+    the norm itself exceeds the float range. Validation takes any finite number, however large."""
+    return math.hypot(*(float(v) for v in values))
+
+
+def saturate_norm(name: str, values: list[float], limit: float, unit: str, warnings: list[str]) -> list[float]:
+    """Scale ``values`` (finite) down to the Euclidean norm ``limit``, with a warning, when it is longer."""
+    length = norm(values)
+    if length <= limit:
+        return [float(v) for v in values]
+    scale = max(abs(float(v)) for v in values)  # divide first: a norm beyond the float range still has a direction
+    unit_vector = [float(v) / scale for v in values]
+    unit_length = norm(unit_vector)
+    warnings.append(f"{name} has length {length:g} {unit}, saturated to {limit:g} {unit}")
+    return [v / unit_length * limit for v in unit_vector]
 
 
 def saturate_symmetric(name: str, values: list[float], limits: list[float], unit: list[str], warnings: list[str]) -> list[float]:

@@ -21,7 +21,9 @@ from common.bounds import (
     WRENCH_FORCE_MAX_N,
     WRENCH_TORQUE_MAX_NM,
     OutOfBounds,
+    norm,
     saturate,
+    saturate_norm,
     saturate_symmetric,
 )
 from common.codec import InvalidMessage, check_finite
@@ -89,14 +91,15 @@ def validate_reference(ref: PoseReference, warnings: list[str]) -> PoseReference
     """Normalise the quaternion (reject a zero one) and saturate the position into the workspace sphere."""
     _require_finite(ref)
     quat = _vec(ref.pose_base.quat_wxyz)
-    norm = float(np.linalg.norm(quat))
-    if norm < 0.5 or norm > 2.0:
-        raise Rejected(f"pose_base.quat_wxyz has norm {norm:.3g}: not a rotation (expected a unit quaternion)")
+    length = norm(quat)  # overflow-free: any finite number may arrive here
+    if length < 0.5 or length > 2.0:
+        raise Rejected(f"pose_base.quat_wxyz has norm {length:.3g}: not a rotation (expected a unit quaternion)")
+    quat = quat / length
     position = _vec(ref.pose_base.position_m)
     centre = _vec(list(WORKSPACE_CENTRE_BASE_M))
-    r = float(np.linalg.norm(position - centre))
+    r = norm(position - centre)
     if r > WORKSPACE_RADIUS_M:
-        position = centre + (position - centre) * (WORKSPACE_RADIUS_M / r)
+        position = centre + saturate_norm("", (position - centre).tolist(), WORKSPACE_RADIUS_M, "m", [])
         warnings.append(
             f"pose_base.position_m is {r:.3f} m from the shoulder, saturated to the workspace radius {WORKSPACE_RADIUS_M} m"
         )
@@ -104,7 +107,7 @@ def validate_reference(ref: PoseReference, warnings: list[str]) -> PoseReference
     if twist is not None:
         twist = saturate_symmetric("twist_base", list(twist), [1.0] * 3 + [2.0] * 3, ["m/s"] * 3 + ["rad/s"] * 3, warnings)
     return msgspec.structs.replace(
-        ref, pose_base=Pose(position.tolist(), (quat / norm).tolist()), twist_base=twist
+        ref, pose_base=Pose(position.tolist(), quat.tolist()), twist_base=twist
     )
 
 

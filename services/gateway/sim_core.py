@@ -12,7 +12,14 @@ import msgspec
 import mujoco
 import numpy as np
 
-from common.bounds import PERTURB_FORCE_MAX_N, PERTURB_TORQUE_MAX_NM, saturate_symmetric
+from common.bounds import (
+    PERTURB_DURATION_MAX_S,
+    PERTURB_FORCE_MAX_N,
+    PERTURB_POINT_MAX_M,
+    PERTURB_TORQUE_MAX_NM,
+    saturate_norm,
+    saturate_symmetric,
+)
 from common.codec import InvalidMessage, check_finite
 from common.config import GatewayConfig, ToolConfig
 from common.geometry import quat_from_matrix
@@ -119,7 +126,13 @@ class SimRobot:
         warnings: list[str] = []
         limits = [PERTURB_FORCE_MAX_N] * 3 + [PERTURB_TORQUE_MAX_NM] * 3
         wrench = saturate_symmetric("wrench", list(p.wrench), limits, ["N"] * 3 + ["N m"] * 3, warnings)
-        self._pending_perturbations.append(msgspec.structs.replace(p, wrench=wrench))
+        # A lever arm or a duration beyond these means nothing physical (and overflowed the step's clock).
+        point = saturate_norm("point_m", list(p.point_m), PERTURB_POINT_MAX_M, "m", warnings)
+        duration = p.duration_s
+        if duration is not None and duration > PERTURB_DURATION_MAX_S:
+            warnings.append(f"duration_s = {duration:g} s saturated to {PERTURB_DURATION_MAX_S:g} s")
+            duration = PERTURB_DURATION_MAX_S
+        self._pending_perturbations.append(msgspec.structs.replace(p, wrench=wrench, point_m=point, duration_s=duration))
         return warnings
 
     def _start_pending_perturbations(self) -> None:

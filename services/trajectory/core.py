@@ -16,7 +16,15 @@ from dataclasses import dataclass, field
 import msgspec
 import numpy as np
 
-from common.bounds import OVERLAY_BOUNDS, TRAJECTORY_BOUNDS, OutOfBounds, saturate
+from common.bounds import (
+    OVERLAY_BOUNDS,
+    TRAJECTORY_BOUNDS,
+    WORKSPACE_CENTRE_BASE_M,
+    WORKSPACE_RADIUS_M,
+    OutOfBounds,
+    norm,
+    saturate,
+)
 from common.codec import InvalidMessage, check_finite
 from common.config import TrajectoryParams
 from common.geometry import matrix_from_quat, orientation_error, quat_multiply, quat_normalize
@@ -87,11 +95,10 @@ def _finite(message: Input) -> None:
 
 
 def _unit_quat(q: list[float], name: str) -> np.ndarray:
-    quat = np.asarray(q, float)
-    norm = float(np.linalg.norm(quat))
-    if not 0.5 < norm < 2.0:
-        raise Rejected(f"{name} has norm {norm:.3g}: not a rotation (expected a unit quaternion)")
-    return quat / norm
+    length = norm(q)  # overflow-free: any finite number may arrive here
+    if not 0.5 < length < 2.0:
+        raise Rejected(f"{name} has norm {length:.3g}: not a rotation (expected a unit quaternion)")
+    return np.asarray(q, float) / length
 
 
 class TrajectoryGenerator:
@@ -198,6 +205,12 @@ class TrajectoryGenerator:
         if self._q_measured is None:
             raise Rejected("no robot state received yet: cannot check the goal is reachable")
         start = self._start_sample(goal.seq + 1 if goal.seq else self._seq + 1)
+        # Before any arithmetic on it (a plan toward an absurd goal overflows): longer than this it lies outside the
+        # workspace sphere in every frame (a displacement of more than its diameter leaves it).
+        length = norm(goal.pose.position_m)
+        if length > 2.0 * WORKSPACE_RADIUS_M + norm(WORKSPACE_CENTRE_BASE_M):
+            raise Rejected(f"pose.position_m has length {length:g} m: in any frame outside the workspace sphere of "
+                           f"radius {WORKSPACE_RADIUS_M} m")
         position = np.asarray(goal.pose.position_m, float)
         if goal.frame == "relative_base":
             position, quat = start.position_m + position, quat_multiply(quat, start.quat_wxyz)
@@ -235,7 +248,7 @@ class TrajectoryGenerator:
             raise Rejected("; ".join(warnings).replace("saturated to", "exceeds its maximum"))
         if overlay.kind == "spiral" and overlay.ring_spacing_m is None:
             raise Rejected("a spiral needs ring_spacing_m (the distance between rings) [m]")
-        if not np.linalg.norm(overlay.normal) > 1e-9:
+        if not norm(overlay.normal) > 1e-9:
             raise Rejected("normal must be a non-zero vector")
         self._count += 1
         return overlay.overlay_id or f"overlay-{self._count}", warnings
