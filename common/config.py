@@ -230,6 +230,12 @@ class ControllerParams(Section, kw_only=True):
                 setattr(self, name, saturate(name, getattr(self, name), bound, warnings))
             except OutOfBounds as exc:
                 raise ValueError(str(exc)) from None
+        if self.nullspace_target_rad is not None:
+            from common.robot_model import POSITION_LIMIT_RAD  # imported late: robot_model imports this module
+
+            for i, (q, limit) in enumerate(zip(self.nullspace_target_rad, POSITION_LIMIT_RAD, strict=True)):
+                if abs(q) > limit:
+                    raise ValueError(f"nullspace_target_rad[{i}] = {q:g} rad is outside the joint limits +-{limit:g} rad")
         if warnings:
             raise ValueError("; ".join(warnings).replace("saturated to", "exceeds its maximum"))
 

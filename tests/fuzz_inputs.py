@@ -43,7 +43,7 @@ from common.messages import (
     TrajectoryOverlay,
     WrenchCommand,
 )
-from common.robot_model import TORQUE_LIMIT_NM
+from common.robot_model import POSITION_LIMIT_RAD, TORQUE_LIMIT_NM
 
 #: Relative key -> message type, for every input of the controller, trajectory, FT estimator and gateways.
 INPUTS: dict[str, type] = {
@@ -119,6 +119,7 @@ _QUATS = st.sampled_from([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0,
                           [0.9, 0.1, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0]])
 _POSITIONS = st.sampled_from([[0.55, 0.0, 0.4], [0.5, 0.1, 0.4], [0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.02, 0.0, 0.0],
                               [0.6, -0.3, 0.2]])
+_CHOICE = st.integers(0, 2**30 - 1)
 _INTS = st.sampled_from([0, 0, 1, 5, 100, 10**6, 2**31, 2**63 - 1, 2**63, 2**64, 2**70, -1, -(2**63) - 1])
 _STRINGS = st.sampled_from(["", "tcp", "link4", "link7", "tool", "g", "goal-1", "overlay-1", "scenario", "trajectory",
                             "x" * 300, "\u0000", "\ud800", "é", "lab/iiwa"])
@@ -157,13 +158,18 @@ def _struct(t: mi.StructType) -> st.SearchStrategy:
     """Every required field and up to four optional ones (drawing all optional fields is slow and rarely deeper)."""
     required = {f.encode_name: value_of(f.type) for f in t.fields if f.required}
     optional = {f.encode_name: value_of(f.type) for f in t.fields if not f.required}
-    chosen = st.lists(st.sampled_from(sorted(optional)), max_size=4, unique=True) if optional else st.just([])
+    names = sorted(optional)
 
     @st.composite
     def build(draw) -> dict:
         out = {name: draw(strategy) for name, strategy in required.items()}
-        for name in draw(chosen):
-            out[name] = draw(optional[name])
+        if names:
+            # Up to four optional fields from one integer (a unique list is a filtered draw, several times slower).
+            choice = draw(_CHOICE)
+            for i in range(choice % 5):
+                name = names[(choice >> (3 + 6 * i)) % len(names)]
+                if name not in out:
+                    out[name] = draw(optional[name])
         return out
 
     return build()
@@ -333,7 +339,10 @@ def _controller_fields() -> list[str]:
 
 
 def expected_value(name: str, value):
-    """A config field as the controller must hold it: bounded fields saturated to their maximum."""
+    """A config field as the controller must hold it: bounded fields saturated to their maximum, the nullspace
+    target into the joint limits."""
+    if name == "nullspace_target_rad" and value is not None:
+        return [float(np.clip(v, -limit, limit)) for v, limit in zip(value, POSITION_LIMIT_RAD, strict=True)]
     bound = CONTROLLER_BOUNDS.get(name)
     if bound is None:
         return value

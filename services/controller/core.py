@@ -39,7 +39,7 @@ from common.messages import (
     RobotState,
     WrenchCommand,
 )
-from common.robot_model import TORQUE_LIMIT_NM
+from common.robot_model import POSITION_LIMIT_RAD, TORQUE_LIMIT_NM
 from services.controller.filters import LowPass, PoseLowPass
 from services.controller.joint_limits import BarrierGains, JointLimitBarrier
 from services.controller.law import Gains, ImpedanceLaw
@@ -84,6 +84,10 @@ def validate_config(update: ControllerConfig, warnings: list[str]) -> Controller
                 changes[name] = saturate(name, value, bound, warnings)
             except OutOfBounds as exc:
                 raise Rejected(str(exc)) from None
+    if update.nullspace_target_rad is not None:
+        # Outside the joint limits it means nothing, and an absurd one overflowed the law's torque.
+        changes["nullspace_target_rad"] = saturate_symmetric("nullspace_target_rad", update.nullspace_target_rad,
+                                                             POSITION_LIMIT_RAD.tolist(), ["rad"] * 7, warnings)
     return msgspec.structs.replace(update, **changes)
 
 

@@ -24,6 +24,7 @@ from common.bounds import (
     OutOfBounds,
     norm,
     saturate,
+    saturate_norm,
 )
 from common.codec import InvalidMessage, check_finite
 from common.config import TrajectoryParams
@@ -174,7 +175,9 @@ class TrajectoryGenerator:
                 return message.goal_id, [], None
             case TrajectoryOverlay():
                 overlay_id, warnings = self._validate_overlay(message)
-                self._pending.append((msgspec.structs.replace(message, overlay_id=overlay_id), None))
+                # Only the normal's direction counts: at most unit length, so a huge one cannot overflow the plane maths.
+                normal = saturate_norm("normal", message.normal, 1.0, "", [])
+                self._pending.append((msgspec.structs.replace(message, overlay_id=overlay_id, normal=normal), None))
                 return overlay_id, warnings, None
         raise Rejected(f"unsupported input type {type(message).__name__}")
 
