@@ -14,6 +14,7 @@ fold of the accepted updates, in the order and at the steps the controller appli
 
 from __future__ import annotations
 
+import copy
 import functools
 import json
 import logging
@@ -202,8 +203,7 @@ VALID: dict[type, list[dict]] = {
 def tree_of(message_type: type) -> st.SearchStrategy:
     """Trees of a message type: generated from its type, or a valid one; built once (building strategies costs
     more than drawing from them)."""
-    valid = st.sampled_from(VALID[message_type]).map(lambda tree: json.loads(json.dumps(tree)))  # a fresh copy
-    return st.one_of(value_of(mi.type_info(message_type)), valid)
+    return st.one_of(value_of(mi.type_info(message_type)), st.sampled_from(VALID[message_type]))
 
 
 # -- mutations ----------------------------------------------------------------------------------------
@@ -284,7 +284,7 @@ def _huge_payload(kind: str, field_name: str) -> bytes:
 @st.composite
 def payloads(draw, message_type: type) -> bytes:
     """One payload for an input of ``message_type``: valid with extreme values, or mutated."""
-    tree = draw(tree_of(message_type))
+    tree = copy.deepcopy(draw(tree_of(message_type)))  # mutated below: never the strategies' shared lists
     mutation = draw(_MUTATION)
     if mutation == "bytes":
         return draw(st.binary(max_size=200))
