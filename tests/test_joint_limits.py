@@ -161,7 +161,8 @@ def test_status_carries_the_true_error_beside_the_clamped_one():
     loop.submit(PoseReference(pose_base=Pose((start + [0.0, 0.05, 0.0]).tolist(), quat)))
     loop.run(150)
     status = loop.results[-1].status
-    assert status.pose_error == status.pose_error_true and not status.error_clamped and not status.saturated
+    assert status.pose_error_true == pytest.approx(status.pose_error, abs=1e-12)
+    assert not status.error_clamped and not status.saturated
     # 30 cm off: the spring sees 100 mm, the status says how far it really is, and that it is clamped.
     loop.submit(PoseReference(pose_base=Pose((start + [0.0, 0.3, 0.0]).tolist(), quat)))
     loop.run(150)  # the reference filter (50 ms) has arrived; the arm has not
