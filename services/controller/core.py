@@ -21,12 +21,14 @@ from common.bounds import (
     WRENCH_FORCE_MAX_N,
     WRENCH_TORQUE_MAX_NM,
     OutOfBounds,
+    norm,
     saturate,
+    saturate_norm,
     saturate_symmetric,
 )
 from common.codec import InvalidMessage, check_finite
 from common.config import ControllerParams
-from common.geometry import matrix_from_quat, quat_normalize
+from common.geometry import matrix_from_quat, orientation_error, quat_normalize
 from common.messages import (
     ControllerConfig,
     ControllerStatus,
@@ -37,11 +39,13 @@ from common.messages import (
     RobotState,
     WrenchCommand,
 )
-from common.robot_model import TORQUE_LIMIT_NM
+from common.robot_model import POSITION_LIMIT_RAD, TORQUE_LIMIT_NM
 from services.controller.fast_law import FastImpedanceLaw
 from services.controller.filters import LowPass, PoseLowPass
+from services.controller.joint_limits import BarrierGains, JointLimitBarrier
 from services.controller.law import Gains
 from services.controller.safety import TorqueGuard
+from services.controller.saturation import SaturationWatch, saturation_causes
 
 SOURCE = "controller"
 Input = ControllerConfig | PoseReference | WrenchCommand
@@ -81,6 +85,10 @@ def validate_config(update: ControllerConfig, warnings: list[str]) -> Controller
                 changes[name] = saturate(name, value, bound, warnings)
             except OutOfBounds as exc:
                 raise Rejected(str(exc)) from None
+    if update.nullspace_target_rad is not None:
+        # Outside the joint limits it means nothing, and an absurd one overflowed the law's torque.
+        changes["nullspace_target_rad"] = saturate_symmetric("nullspace_target_rad", update.nullspace_target_rad,
+                                                             POSITION_LIMIT_RAD.tolist(), ["rad"] * 7, warnings)
     return msgspec.structs.replace(update, **changes)
 
 
@@ -88,14 +96,15 @@ def validate_reference(ref: PoseReference, warnings: list[str]) -> PoseReference
     """Normalise the quaternion (reject a zero one) and saturate the position into the workspace sphere."""
     _require_finite(ref)
     quat = _vec(ref.pose_base.quat_wxyz)
-    norm = float(np.linalg.norm(quat))
-    if norm < 0.5 or norm > 2.0:
-        raise Rejected(f"pose_base.quat_wxyz has norm {norm:.3g}: not a rotation (expected a unit quaternion)")
+    length = norm(quat)  # overflow-free: any finite number may arrive here
+    if length < 0.5 or length > 2.0:
+        raise Rejected(f"pose_base.quat_wxyz has norm {length:.3g}: not a rotation (expected a unit quaternion)")
+    quat = quat / length
     position = _vec(ref.pose_base.position_m)
     centre = _vec(list(WORKSPACE_CENTRE_BASE_M))
-    r = float(np.linalg.norm(position - centre))
+    r = norm(position - centre)
     if r > WORKSPACE_RADIUS_M:
-        position = centre + (position - centre) * (WORKSPACE_RADIUS_M / r)
+        position = centre + saturate_norm("", (position - centre).tolist(), WORKSPACE_RADIUS_M, "m", [])
         warnings.append(
             f"pose_base.position_m is {r:.3f} m from the shoulder, saturated to the workspace radius {WORKSPACE_RADIUS_M} m"
         )
@@ -103,7 +112,7 @@ def validate_reference(ref: PoseReference, warnings: list[str]) -> PoseReference
     if twist is not None:
         twist = saturate_symmetric("twist_base", list(twist), [1.0] * 3 + [2.0] * 3, ["m/s"] * 3 + ["rad/s"] * 3, warnings)
     return msgspec.structs.replace(
-        ref, pose_base=Pose(position.tolist(), (quat / norm).tolist()), twist_base=twist
+        ref, pose_base=Pose(position.tolist(), quat.tolist()), twist_base=twist
     )
 
 
@@ -138,6 +147,8 @@ class ImpedanceController:
         self._wrench_filter = LowPass(np.zeros(6))
         self._ref_filter = PoseLowPass(np.zeros(3), np.array([1.0, 0, 0, 0]))
         self._nullspace_filter = LowPass(np.zeros(self.law.nv))
+        self.joint_limits = JointLimitBarrier(pin_model)
+        self.saturation = SaturationWatch(SOURCE)
         self._retarget()
 
     def _retarget(self) -> None:
@@ -167,6 +178,7 @@ class ImpedanceController:
         """
         self._started = False
         self._last_stamp_ns = None
+        self.saturation.reset()
         self._reference = None
         self._set_wrench(WrenchCommand(wrench=[0.0] * 6))
         self._wrench_filter.value[:] = 0.0
@@ -295,14 +307,25 @@ class ImpedanceController:
             # The gateway holds the arm with its own torque: the next command ramps from what it applies.
             applied = _vec(state.tau_commanded_nm)
             self.guard.reset(applied if out.tau_gravity_nm is None else applied - out.tau_gravity_nm)
+        barrier_gains = BarrierGains(p.joint_limit_zone_rad, p.joint_limit_torque_fraction,
+                                     p.joint_limit_damping_factor) if p.joint_limit_avoidance else None
+        barrier = self.joint_limits(q, dq, barrier_gains)
+        tau_law = out.tau_nm + barrier.tau_nm if barrier.active else out.tau_nm
         # One sample's rate budget: after an outage the measured dt is long, but the new torque applies at once.
         rate_dt = min(dt, state.sample_time_s) if state.sample_time_s > 0.0 else dt
-        guarded = self.guard.apply(out.tau_nm, p.torque_rate_limit_nm_s, rate_dt, out.tau_gravity_nm)
+        guarded = self.guard.apply(tau_law, p.torque_rate_limit_nm_s, rate_dt, out.tau_gravity_nm)
         if guarded.non_finite:
             events.append(Event(level="error", code="non_finite_torque", seq=state.seq, stamp_ns=state.stamp_ns,
                                 source=SOURCE, message="the law gave a non-finite torque; ramping to zero"))
         tau = guarded.tau_nm.tolist()
         header = {"seq": state.seq, "stamp_ns": state.stamp_ns, "source": SOURCE}
+        # Saturation: the true (unclamped) error, and one event when a saturation lasts (see saturation.py).
+        error_true = np.concatenate((out.position_tcp_base_m - self._ref_filter.position_m,
+                                     orientation_error(out.quat_tcp_base_wxyz, self._ref_filter.quat_wxyz)))
+        causes = saturation_causes(error_true, p.error_clamp_translational_m, p.error_clamp_rotational_rad,
+                                   self.joint_limits.joints_at_limit(q, barrier_gains), guarded.tau_nm,
+                                   self.guard.torque_limit_nm)
+        events += self.saturation.update(causes, p.saturation_event_s, state.seq, state.stamp_ns)
         command = JointTorqueCommand(tau_nm=tau, **header)
         status = ControllerStatus(
             pose_error=out.pose_error.tolist(),
@@ -315,6 +338,10 @@ class ImpedanceController:
             rate_limited=guarded.rate_limited,
             torque_limited=guarded.torque_limited,
             tick_compute_us=0.0,
+            pose_error_true=error_true.tolist(),
+            error_clamped=any(kind == "error_clamp" for kind, _ in causes),
+            tau_joint_limit_nm=barrier.tau_nm.tolist() if barrier.active else None,
+            saturated=self.saturation.saturated,
             **header,
         )
         return StepResult(command, status, events)
