@@ -51,6 +51,37 @@ class BusConfig(Section, kw_only=True):
     """``peer``: data flows directly between services once the router introduced them; ``client``: all via the router."""
 
 
+class JointFrictionConfig(Section, kw_only=True):
+    """Per-joint friction of the simulated robot (``services/gateway/friction.py``), off by default.
+
+    Stribeck model: ``tau_f = -(c + (s - c) exp(-(dq / v_s)^2)) sign(dq) - v dq``. Defaults are estimates for the
+    iiwa 14, not an identification: sized so that the stationary Cartesian error at 200 N/m is about 2 cm, as the
+    thesis saw on the real robot (0.02 m x 200 N/m x ~0.6 m lever is about 2.4 N m at the base joints)."""
+
+    enabled: bool = False
+    coulomb_nm: JointVec = msgspec.field(default_factory=lambda: [1.2, 1.2, 0.8, 0.8, 0.4, 0.3, 0.2])
+    stiction_nm: JointVec = msgspec.field(default_factory=lambda: [1.8, 1.8, 1.2, 1.2, 0.6, 0.45, 0.3])
+    """Breakaway torque at rest (at least the Coulomb level) [N m]."""
+    viscous_nm_s_rad: JointVec = msgspec.field(default_factory=lambda: [0.5, 0.5, 0.3, 0.3, 0.1, 0.1, 0.05])
+    stribeck_velocity_rad_s: Positive = 0.02
+
+    def __post_init__(self) -> None:
+        for name in ("coulomb_nm", "stiction_nm", "viscous_nm_s_rad"):
+            if any(v < 0.0 for v in getattr(self, name)):
+                raise ValueError(f"joint_friction.{name} must not be negative: {getattr(self, name)}")
+        if any(s < c for s, c in zip(self.stiction_nm, self.coulomb_nm, strict=True)):
+            raise ValueError(f"joint_friction.stiction_nm {self.stiction_nm} must be at least coulomb_nm {self.coulomb_nm}")
+
+
+class CommandDelayConfig(Section, kw_only=True):
+    """A delay line between the controller and the simulated joints (``services/gateway/delay.py``), off by default:
+    each command is applied ``steps`` control periods late, plus a random ``0..jitter_steps`` more (seeded)."""
+
+    steps: Annotated[int, Meta(ge=0, le=1000)] = 0
+    jitter_steps: Annotated[int, Meta(ge=0, le=1000)] = 0
+    seed: int = 0
+
+
 class GatewayConfig(Section, kw_only=True):
     """The simulated robot and the clock."""
 
@@ -74,6 +105,8 @@ class GatewayConfig(Section, kw_only=True):
     lockstep_participants: list[str] = msgspec.field(default_factory=list)
     """Services besides the controller whose ``clock/ack`` the lockstep gateway waits for every step."""
     lockstep_stall_warning_s: Positive = 2.0
+    joint_friction: JointFrictionConfig = msgspec.field(default_factory=JointFrictionConfig)
+    command_delay: CommandDelayConfig = msgspec.field(default_factory=CommandDelayConfig)
     backend: Literal["sim", "fri"] = "sim"
     """``sim``: the MuJoCo robot in this process; ``fri``: a real robot (or fri-mock) over KUKA FRI, see ``[fri]``."""
 

@@ -27,6 +27,8 @@ from common.robot_model import (
     SimOptions,
     load_mujoco,
 )
+from services.gateway.delay import command_delay
+from services.gateway.friction import joint_friction
 
 SOURCE = "gateway"
 
@@ -60,6 +62,8 @@ class SimRobot:
         self.tool_body = self.model.body(TOOL_BODY).id
         self._robot_bodies = {self.model.body(n).id for n in (*LINK_NAMES, TOOL_BODY)}
         self.gravity_compensation = self.config.gravity_compensation
+        self.friction = joint_friction(self.config.joint_friction, self.model, self.vadr)
+        self.delay = command_delay(self.config.command_delay)
         self.seq = 0
         self.tau_commanded = np.zeros(7)
         self._tau_external = np.zeros(7)
@@ -171,6 +175,7 @@ class SimRobot:
     def step(self, tau_overlay_nm: np.ndarray) -> None:
         """Advance one control period with the overlay torque [N m] held; the seq advances by one."""
         tau = np.clip(np.nan_to_num(np.asarray(tau_overlay_nm, dtype=float)), -TORQUE_LIMIT_NM, TORQUE_LIMIT_NM)
+        tau = self.delay(tau) if self.delay else tau
         self.tau_commanded[:] = tau
         self._start_pending_perturbations()
         for _ in range(self.config.physics_substeps):
@@ -178,6 +183,8 @@ class SimRobot:
             # ctrlrange is the torque limit: MuJoCo clamps the sum of gravity compensation and overlay.
             self.data.ctrl[:] = total
             self._apply_perturbation()
+            if self.friction:
+                self.friction.update(self.data.qvel[self.vadr])
             mujoco.mj_step(self.model, self.data)
         self.seq += 1
         # Kinematics at the new state, so that state and truth describe the same instant.

@@ -34,6 +34,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "services.impctl.cmd_ft",
     "services.impctl.cmd_record",
     "services.impctl.cmd_fri",
+    "services.impctl.cmd_experiment",
 )
 BODIES = ("tcp", "tool", *(f"link{i}" for i in range(1, 8)))
 

@@ -1,0 +1,24 @@
+"""Every experiment by name, in the order ``run all`` runs them."""
+
+from __future__ import annotations
+
+from services.experiments.spec import Experiment, ExperimentError
+from services.experiments.tracking import TRACKING, TRACKING_FRICTION
+
+EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (TRACKING, TRACKING_FRICTION)}
+
+
+def get(name: str) -> Experiment:
+    try:
+        return EXPERIMENTS[name]
+    except KeyError:
+        raise ExperimentError(f"no experiment {name!r}: use one of {', '.join(EXPERIMENTS)}") from None
+
+
+def experiment_for_session(session_id: str) -> Experiment:
+    """The experiment a recording belongs to, from its session id ``<name>--<label>``."""
+    name = session_id.split("--")[0]
+    if name not in EXPERIMENTS:
+        raise ExperimentError(f"session {session_id!r} is not an experiment's recording (its id does not start with "
+                              f"one of {', '.join(EXPERIMENTS)} followed by '--'): name one with --experiment")
+    return EXPERIMENTS[name]
