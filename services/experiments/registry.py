@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from services.experiments.spec import Experiment, ExperimentError
+from services.experiments.compliance import ROTATIONAL, TRANSLATIONAL
 from services.experiments.tracking import TRACKING, TRACKING_FRICTION
 
-EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (TRACKING, TRACKING_FRICTION)}
+EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (TRACKING, TRACKING_FRICTION, TRANSLATIONAL, ROTATIONAL)}
 
 
 def get(name: str) -> Experiment:

@@ -10,6 +10,7 @@ from collections import defaultdict
 from typing import Any
 
 import msgspec
+import numpy as np
 import tomli_w
 
 from common.config import StackConfig
@@ -56,3 +57,41 @@ class Script:
         steps = [{"at_seq": seq, "key": key, "payload": payload}
                  for seq in sorted(self._steps) for key, payload in self._steps[seq]]
         return tomli_w.dumps({"step": steps})
+
+
+_PIN: dict = {}
+
+
+def _pin_model():
+    if "model" not in _PIN:
+        from common.robot_model import load_pinocchio
+
+        _PIN["model"] = load_pinocchio()
+    return _PIN["model"]
+
+
+def tcp_pose(q_rad: list[float]) -> tuple[list[float], list[float]]:
+    """TCP position [m] and quaternion (w, x, y, z) in the base frame at joint angles ``q_rad`` (default tool)."""
+    import pinocchio as pin
+
+    from common.geometry import quat_from_matrix
+    from common.robot_model import TCP_SITE
+
+    model = _pin_model()
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, np.asarray(q_rad, dtype=float))
+    X = data.oMf[model.getFrameId(TCP_SITE)]
+    return X.translation.tolist(), quat_from_matrix(X.rotation).tolist()
+
+
+def start_q(position_m: list[float], quat_wxyz: list[float] | None = None) -> list[float]:
+    """Joint angles [rad] with the TCP at ``position_m`` (tool pointing down as at the working pose, unless
+    ``quat_wxyz``), from the working pose as seed; used as ``[gateway] initial_q_rad``."""
+    from common.config import WORKING_POSE_RAD
+    from services.trajectory.reach import ReachChecker
+
+    quat = quat_wxyz or tcp_pose(WORKING_POSE_RAD)[1]
+    q, _ = ReachChecker(_pin_model()).solve(np.asarray(position_m), np.asarray(quat), np.asarray(WORKING_POSE_RAD))
+    if q is None:
+        raise ValueError(f"no joint angles put the TCP at {position_m}")
+    return q.tolist()
