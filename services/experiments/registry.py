@@ -5,12 +5,13 @@ from __future__ import annotations
 from services.experiments.compliance import ROTATIONAL, TRANSLATIONAL
 from services.experiments.nullspace import NULLSPACE
 from services.experiments.reach import REACH
+from services.experiments.singularity import SINGULARITY
 from services.experiments.sliding import SLIDING
 from services.experiments.spec import Experiment, ExperimentError
 from services.experiments.tracking import TRACKING, TRACKING_FRICTION
 
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
-    TRACKING, TRACKING_FRICTION, SLIDING, TRANSLATIONAL, ROTATIONAL, NULLSPACE, REACH,
+    TRACKING, TRACKING_FRICTION, SLIDING, TRANSLATIONAL, ROTATIONAL, NULLSPACE, SINGULARITY, REACH,
 )}
 
 

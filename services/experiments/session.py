@@ -8,13 +8,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from services.experiments.spec import Session
+from services.experiments.spec import ExperimentError, Session
 
 
 def record(session: Session, directory: Path, session_id: str) -> Path:
     """Run ``session`` lockstep in one process and return its recording."""
     from services.recorder.composed import record_composed_session  # the one place that names the composition
 
-    (path,) = record_composed_session(session.config, session.steps, directory, script=session.script,
-                                      session_id=session_id, services=session.services)
+    try:
+        (path,) = record_composed_session(session.config, session.steps, directory, script=session.script,
+                                          session_id=session_id, services=session.services)
+    except RuntimeError as exc:  # a scripted input was refused: the scenario is wrong, say which
+        raise ExperimentError(f"session {session_id}: {exc}") from None
     return path
