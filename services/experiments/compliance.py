@@ -51,13 +51,13 @@ def _pushes(script: Script, t0: float, wrenches: list[list[float]], hold_s: floa
 
 
 def translational_sessions(options: Options) -> list[Session]:
-    hold, rest = (2.5, 1.0) if options.short else (4.0, 2.0)
+    hold, rest = (1.5, 0.5) if options.short else (4.0, 2.0)
     forces = [[1.2, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [0.8, 0.8, 0.0]]
     if options.short:
-        forces = forces[:2]
+        forces = forces[:1]
     script = Script()
     t = _pushes(script, 0.5, [[*f, 0.0, 0.0, 0.0] for f in forces], hold, rest)
-    shake_s, frequency_hz = (2.0 if options.short else 4.0), 2.5
+    shake_s, frequency_hz = (1.2 if options.short else 4.0), 2.5
     half = 0.5 / frequency_hz
     for i in range(int(shake_s / half)):
         script.at(t + i * half, "sim/perturb", wrench=[1.5 if i % 2 == 0 else -1.5, 0, 0, 0, 0, 0], body="tcp",
@@ -72,7 +72,7 @@ def rotational_sessions(options: Options) -> list[Session]:
     hold, rest = (3.0, 1.0) if options.short else (4.0, 2.0)
     torques = [[0.9, 0.0, 0.0], [0.0, 0.9, 0.0], [0.0, 0.0, 0.9]]
     if options.short:
-        torques = torques[::2]
+        torques = torques[:1]
     script = Script()
     t = _pushes(script, 0.5, [[0.0, 0.0, 0.0, *m] for m in torques], hold, rest)
     config = session_config(controller={"stiffness_translational_n_m": [2000.0] * 3,

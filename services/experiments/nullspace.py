@@ -29,7 +29,7 @@ def sessions(options: Options) -> list[Session]:
     for f in pushes:
         t = ramped_push(script, t, [*f, 0.0, 0.0, 0.0], hold, body="link4") + rest
     script.at(t, "controller/config", stiffness_nullspace_nm_rad=RETURN_STIFFNESS_NM_RAD)
-    t += 3.0 if options.short else 5.0
+    t += 2.5 if options.short else 5.0
     config = session_config(controller={"stiffness_translational_n_m": [2000.0] * 3,
                                         "stiffness_rotational_nm_rad": [200.0] * 3, "stiffness_nullspace_nm_rad": 0.0})
     return [Session("K2000-R200-N0", config, int(t * 1000), script.build())]

@@ -18,8 +18,8 @@ from common.config import StackConfig
 from common.messages import ControllerStatus, FtWrench, RobotState, SimTruth, TrajectoryStatus
 from services.playback.source import RecordingError, open_recording
 
-INPUT_KEYS = ("controller/config", "controller/wrench", "sim/perturb", "trajectory/goal", "trajectory/cancel",
-              "trajectory/overlay")
+INPUT_KEYS = ("controller/config", "controller/reference", "controller/wrench", "sim/perturb", "trajectory/goal",
+              "trajectory/cancel", "trajectory/overlay")
 
 
 @dataclass
@@ -58,8 +58,9 @@ class SessionData:
         """Robot time [s] of steps ``seq``."""
         return np.asarray(seq, dtype=float) * self.period_s
 
-    def inputs_on(self, key: str) -> list[Input]:
-        return [i for i in self.inputs if i.key == key]
+    def inputs_on(self, key: str, source: str | None = None) -> list[Input]:
+        """Inputs on ``key`` in step order (only those from ``source`` when given, e.g. ``scenario``)."""
+        return [i for i in self.inputs if i.key == key and (source is None or i.payload.get("source") == source)]
 
 
 def _rows(items: list, fields: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -90,7 +91,8 @@ def load_session(path: str | Path) -> SessionData:
         except (msgspec.ValidationError, msgspec.DecodeError) as exc:
             raise RecordingError(f"{path}: the session config in its metadata cannot be read: {exc}") from None
         channels = rec.channels
-        for channel_id, _, _, data in rec.raw_messages():
+        state_log_ns: dict[int, int] = {}
+        for channel_id, log_time, _, data in rec.raw_messages():
             channel = channels[channel_id]
             key = channel.relative_key
             if channel.derived:
@@ -98,6 +100,8 @@ def load_session(path: str | Path) -> SessionData:
             try:
                 if key in decoders and channel.via == "put":
                     lists[key].append(decoders[key].decode(data))
+                    if key == "robot/state":
+                        state_log_ns.setdefault(lists[key][-1].seq, log_time)
                 elif key in INPUT_KEYS:
                     payload = msgspec.json.decode(data)
                     inputs.append(Input(int(payload.get("seq", 0)), key, payload))
@@ -113,6 +117,7 @@ def load_session(path: str | Path) -> SessionData:
         "stamp_s": lambda m: m.stamp_ns * 1e-9, "q": lambda m: m.q_rad, "dq": lambda m: m.dq_rad_s,
         "tau_commanded": lambda m: m.tau_commanded_nm, "tau_measured": lambda m: m.tau_measured_nm,
         "p": lambda m: m.pose_tool_base.position_m, "quat": lambda m: m.pose_tool_base.quat_wxyz})
+    data.state["log_time_s"] = np.array([state_log_ns[k] * 1e-9 for k in data.state["seq"].tolist()])
     data.status = _rows(lists["controller/status"], {
         "pose_error": lambda m: m.pose_error, "p_ref": lambda m: m.reference_base.position_m,
         "quat_ref": lambda m: m.reference_base.quat_wxyz, "stiffness": lambda m: m.stiffness_effective,

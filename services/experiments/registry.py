@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 from services.experiments.compliance import ROTATIONAL, TRANSLATIONAL
+from services.experiments.compute import COMPUTE
+from services.experiments.delay import DELAY
 from services.experiments.nullspace import NULLSPACE
 from services.experiments.reach import REACH
 from services.experiments.singularity import SINGULARITY
@@ -11,7 +13,7 @@ from services.experiments.spec import Experiment, ExperimentError
 from services.experiments.tracking import TRACKING, TRACKING_FRICTION
 
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
-    TRACKING, TRACKING_FRICTION, SLIDING, TRANSLATIONAL, ROTATIONAL, NULLSPACE, SINGULARITY, REACH,
+    TRACKING, TRACKING_FRICTION, SLIDING, TRANSLATIONAL, ROTATIONAL, NULLSPACE, SINGULARITY, REACH, DELAY, COMPUTE,
 )}
 
 

@@ -31,7 +31,7 @@ SIGMA_SINGULAR = 0.03
 
 
 def sessions(options: Options) -> list[Session]:
-    hold_s = 4.0 if options.short else 16.0
+    hold_s = 2.5 if options.short else 16.0
     p_sing, q_sing = tcp_pose(Q_SINGULAR_RAD)
     script = Script()
     script.at(0.5, "controller/config", stiffness_nullspace_nm_rad=20.0, nullspace_target_rad=Q_SINGULAR_RAD)
@@ -45,7 +45,7 @@ def sessions(options: Options) -> list[Session]:
               pose={"position_m": OUT_M, "quat_wxyz": [1.0, 0.0, 0.0, 0.0]})
     config = session_config(gateway={"scene": "empty"},
                             controller={"stiffness_translational_n_m": [K_START_N_M] * 3, "stiffness_nullspace_nm_rad": 0.0})
-    return [Session("elbow-straight", config, int((t_change + 5.0) * 1000), script.build())]
+    return [Session("elbow-straight", config, int((t_change + (3.5 if options.short else 5.0)) * 1000), script.build())]
 
 
 def direction_reversals(x: np.ndarray, hysteresis: float = 1e-3) -> int:
