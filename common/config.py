@@ -91,8 +91,9 @@ class GatewayConfig(Section, kw_only=True):
     gravity_compensation: bool = True
     """The robot compensates gravity itself, as the iiwa does; the controller then sends the overlay only."""
     initial_q_rad: JointVec = msgspec.field(default_factory=lambda: list(WORKING_POSE_RAD))
-    scene: Literal["table", "empty", "block"] = "table"
-    """``table``: a table top at z = 0.20 m; ``empty``: the arm alone; ``block``: a fixed block, face at x = 0.60 m."""
+    scene: Literal["table", "empty", "block", "peg", "peg_rough"] = "table"
+    """``table``: a table top at z = 0.20 m; ``empty``: the arm alone; ``block``: a fixed block, face at x = 0.60 m;
+    ``peg`` / ``peg_rough``: a box with a 25 mm hole on the table and a 20 mm peg on the tool (contact friction 0.3 / 0.8)."""
     joint_damping_nm_s_rad: NonNegative = 0.0
     """Viscous joint friction in the simulator (a real-robot-like option; zero by default)."""
     joint_frictionloss_nm: NonNegative = 0.0

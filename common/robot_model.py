@@ -18,6 +18,9 @@ MODEL_DIR = Path(__file__).resolve().parent / "models" / "iiwa14"
 ROBOT_XML = MODEL_DIR / "iiwa14.xml"
 SCENE_XML = MODEL_DIR / "scene.xml"
 BLOCK_SCENE_XML = MODEL_DIR / "scene_block.xml"
+PEG_TOOL_XML = MODEL_DIR / "peg_tool.xml"
+#: Peg-in-hole scenes: a box with a hole (two contact frictions) and the peg of ``peg_tool.xml`` on the tool.
+PEG_SCENES = {"peg": MODEL_DIR / "scene_peg.xml", "peg_rough": MODEL_DIR / "scene_peg_rough.xml"}
 
 JOINT_NAMES = tuple(f"joint{i}" for i in range(1, 8))
 LINK_NAMES = tuple(f"link{i}" for i in range(1, 8))
@@ -72,8 +75,11 @@ def load_mujoco(tool: ToolConfig | None = None, options: SimOptions | None = Non
     """Compile the simulated plant: the scene (or the robot alone) with the configured tool."""
     tool = tool or ToolConfig()
     options = options or SimOptions()
-    path = {"table": SCENE_XML, "block": BLOCK_SCENE_XML}.get(options.scene, ROBOT_XML)
+    path = {"table": SCENE_XML, "block": BLOCK_SCENE_XML, **PEG_SCENES}.get(options.scene, ROBOT_XML)
     spec = _spec(path, tool)
+    if options.scene in PEG_SCENES:  # the peg tool: attached to the tool body, in the simulated plant only
+        peg = mujoco.MjSpec.from_file(str(PEG_TOOL_XML))
+        spec.body(TOOL_BODY).add_frame().attach_body(peg.body("body"), "peg_", "")
     for name in JOINT_NAMES:
         joint = spec.joint(name)
         joint.damping = [options.joint_damping_nm_s_rad, 0.0, 0.0]  # MuJoCo 4: polynomial coefficients

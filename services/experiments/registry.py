@@ -6,6 +6,7 @@ from services.experiments.compliance import ROTATIONAL, TRANSLATIONAL
 from services.experiments.compute import COMPUTE
 from services.experiments.delay import DELAY
 from services.experiments.nullspace import NULLSPACE
+from services.experiments.peg import PEG, PEG_FRICTION
 from services.experiments.reach import REACH
 from services.experiments.singularity import SINGULARITY
 from services.experiments.sliding import SLIDING
@@ -13,7 +14,8 @@ from services.experiments.spec import Experiment, ExperimentError
 from services.experiments.tracking import TRACKING, TRACKING_FRICTION
 
 EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
-    TRACKING, TRACKING_FRICTION, SLIDING, TRANSLATIONAL, ROTATIONAL, NULLSPACE, SINGULARITY, REACH, DELAY, COMPUTE,
+    TRACKING, TRACKING_FRICTION, SLIDING, TRANSLATIONAL, ROTATIONAL, NULLSPACE, SINGULARITY, REACH, PEG, PEG_FRICTION,
+    DELAY, COMPUTE,
 )}
 
 

@@ -62,36 +62,43 @@ class Script:
 _PIN: dict = {}
 
 
-def _pin_model():
-    if "model" not in _PIN:
+def _pin_model(tool=None):
+    import msgspec as _msgspec
+
+    from common.config import ToolConfig
+
+    tool = tool or ToolConfig()
+    key = _msgspec.json.encode(tool)
+    if key not in _PIN:
         from common.robot_model import load_pinocchio
 
-        _PIN["model"] = load_pinocchio()
-    return _PIN["model"]
+        _PIN[key] = load_pinocchio(tool)
+    return _PIN[key]
 
 
-def tcp_pose(q_rad: list[float]) -> tuple[list[float], list[float]]:
-    """TCP position [m] and quaternion (w, x, y, z) in the base frame at joint angles ``q_rad`` (default tool)."""
+def tcp_pose(q_rad: list[float], tool=None) -> tuple[list[float], list[float]]:
+    """TCP position [m] and quaternion (w, x, y, z) in the base frame at joint angles ``q_rad`` (``tool``: a
+    ``ToolConfig``, default the standard tool)."""
     import pinocchio as pin
 
     from common.geometry import quat_from_matrix
     from common.robot_model import TCP_SITE
 
-    model = _pin_model()
+    model = _pin_model(tool)
     data = model.createData()
     pin.framesForwardKinematics(model, data, np.asarray(q_rad, dtype=float))
     X = data.oMf[model.getFrameId(TCP_SITE)]
     return X.translation.tolist(), quat_from_matrix(X.rotation).tolist()
 
 
-def start_q(position_m: list[float], quat_wxyz: list[float] | None = None) -> list[float]:
+def start_q(position_m: list[float], quat_wxyz: list[float] | None = None, tool=None) -> list[float]:
     """Joint angles [rad] with the TCP at ``position_m`` (tool pointing down as at the working pose, unless
     ``quat_wxyz``), from the working pose as seed; used as ``[gateway] initial_q_rad``."""
     from common.config import WORKING_POSE_RAD
     from services.trajectory.reach import ReachChecker
 
     quat = quat_wxyz or tcp_pose(WORKING_POSE_RAD)[1]
-    q, _ = ReachChecker(_pin_model()).solve(np.asarray(position_m), np.asarray(quat), np.asarray(WORKING_POSE_RAD))
+    q, _ = ReachChecker(_pin_model(tool)).solve(np.asarray(position_m), np.asarray(quat), np.asarray(WORKING_POSE_RAD))
     if q is None:
         raise ValueError(f"no joint angles put the TCP at {position_m}")
     return q.tolist()

@@ -1,0 +1,146 @@
+"""Peg-in-hole with a spiral search, Figures 5.11/5.12: a 20 mm peg, a box with a 25 mm hole, seeded start offsets.
+
+The peg (``common/models/iiwa14/peg_tool.xml``) starts 2 cm above the box (``scene_peg.xml``: top face at z = 0.25 m,
+hole at (0.55, 0)), offset from the hole by a seeded random vector of up to 1 cm. Gains as in the thesis: 300 N/m
+in x and y, close to zero (5 N/m) in z with a 5 N downward force, 100/100/5 N m/rad, zero nullspace stiffness. An
+Archimedean spiral (rings 4 mm apart, out to 15 mm, 12 mm/s) searches while the peg presses on the box. Inserted:
+the peg tip at least 15 mm below the box surface. Contact: the tip within 1 mm of the surface. The search runs at
+two contact frictions of peg and box (0.3: ``peg``; 0.8: ``peg_rough``), and with joint friction on when asked.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.config import WORKING_POSE_RAD, ToolConfig
+from services.experiments import plots
+from services.experiments.recording import SessionData
+from services.experiments.scenario import Script, session_config, start_q, tcp_pose
+from services.experiments.spec import Check, Experiment, Options, Session, Summary
+
+HOLE_XY_M = (0.55, 0.0)
+BOX_TOP_Z_M = 0.25
+INSERTED_DEPTH_M = 0.015
+CONTACT_TOLERANCE_M = 0.001
+START_HEIGHT_M = 0.02
+MAX_OFFSET_M = 0.01
+PEG_TOOL = {"tcp_offset_m": [0.0, 0.0, 0.15], "mass_kg": 0.2}
+SCENES = {"peg": 0.3, "peg_rough": 0.8}
+SEEDS = 20
+THESIS_CONTACT_S, THESIS_INSERTED_S = 2.0, 18.0
+
+
+def _offsets(seed: int, count: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    radius = MAX_OFFSET_M * np.sqrt(rng.uniform(0.0, 1.0, count))  # uniform over the disc
+    angle = rng.uniform(0.0, 2 * np.pi, count)
+    return np.stack([radius * np.cos(angle), radius * np.sin(angle)], axis=1)
+
+
+def sessions(options: Options) -> list[Session]:
+    tool = ToolConfig(**PEG_TOOL)
+    quat = tcp_pose(WORKING_POSE_RAD, tool)[1]
+    duration = 12.0 if options.short else 20.0
+    scenes = ("peg",) if options.short else tuple(SCENES)
+    out = []
+    for scene in scenes:
+        for i, (dx, dy) in enumerate(_offsets(options.seed, 1 if options.short else SEEDS)):
+            start = [HOLE_XY_M[0] + dx, HOLE_XY_M[1] + dy, BOX_TOP_Z_M + START_HEIGHT_M]
+            q0 = start_q(start, quat, tool)
+            config = session_config(
+                tool=PEG_TOOL,
+                gateway={"scene": scene, "initial_q_rad": q0, "joint_friction": {"enabled": options.friction}},
+                controller={"stiffness_translational_n_m": [300.0, 300.0, 5.0],
+                            "stiffness_rotational_nm_rad": [100.0, 100.0, 5.0], "stiffness_nullspace_nm_rad": 0.0})
+            script = (Script()
+                      .at(0.05, "controller/wrench", wrench=[0.0, 0.0, -5.0, 0.0, 0.0, 0.0], frame="base")
+                      .at(1.0, "trajectory/overlay", overlay_id="spiral", kind="spiral", radius_m=0.015, speed_m_s=0.012,
+                          ring_spacing_m=0.004, normal=[0.0, 0.0, 1.0], frame="base"))
+            label = f"{scene.replace('_', '-')}-s{options.seed}-{i:02d}"
+            out.append(Session(label, config, int(duration * 1000), script.build()))
+    return out
+
+
+def analyse(data: SessionData) -> dict[str, Any]:
+    ts = data.t(data.state["seq"])
+    z = data.state["p"][:, 2]
+    contact = np.flatnonzero(z <= BOX_TOP_Z_M + CONTACT_TOLERANCE_M)
+    inserted = np.flatnonzero(z <= BOX_TOP_Z_M - INSERTED_DEPTH_M)
+    xy0 = data.state["p"][0, :2]
+    return {"scene": data.config.gateway.scene, "friction_contact": SCENES.get(data.config.gateway.scene),
+            "joint_friction": data.config.gateway.joint_friction.enabled,
+            "start_offset_m": float(np.linalg.norm(xy0 - np.asarray(HOLE_XY_M))),
+            "contact_s": float(ts[contact[0]]) if len(contact) else None,
+            "inserted_s": float(ts[inserted[0]]) if len(inserted) else None, "inserted": bool(len(inserted)),
+            "depth_final_m": float(BOX_TOP_Z_M - z[-1])}
+
+
+def summarise(datas: list[SessionData], ms: list[dict[str, Any]]) -> Summary:
+    checks, metrics = [], {}
+    for scene in sorted({m["scene"] for m in ms}):
+        rows = [m for m in ms if m["scene"] == scene]
+        rate = sum(m["inserted"] for m in rows) / len(rows)
+        ins = [m["inserted_s"] for m in rows if m["inserted"]]
+        con = [m["contact_s"] for m in rows if m["contact_s"] is not None]
+        friction = rows[0]["friction_contact"]
+        metrics[scene] = {"success_rate": rate, "runs": len(rows),
+                          "contact_median_s": float(np.median(con)) if con else None,
+                          "inserted_median_s": float(np.median(ins)) if ins else None,
+                          "inserted_max_s": float(np.max(ins)) if ins else None}
+        checks.append(Check(f"inserted, contact friction {friction:g}", f"{rate * 100:.0f} % of {len(rows)}",
+                            "inserted after sliding on the box (Fig. 5.11)", ">= 95 %", rate >= 0.95))
+        if ins:
+            checks.append(Check(f"time to contact / insertion (median, max), friction {friction:g}",
+                                f"{metrics[scene]['contact_median_s']:.1f} s / {np.median(ins):.1f} s, {np.max(ins):.1f} s",
+                                f"contact from about {THESIS_CONTACT_S:g} s, search until about {THESIS_INSERTED_S:g} s "
+                                "(sim); about twice as long on the robot", "reported", None))
+    notes = ["The thesis' real peg search took about twice as long as its simulation and it blamed stiction and the "
+             "unknown contact friction; run with joint friction on (`impctl experiment run peg_in_hole_friction`) and "
+             "compare the medians above."]
+    return Summary(metrics, checks, notes)
+
+
+def plot(datas: list[SessionData], ms: list[dict[str, Any]], outdir: Path) -> list[Path]:
+    """Figure 5.11: the xy path (start magenta, end cyan) and z over time, for the first session of each scene."""
+    out = []
+    for scene in sorted({m["scene"] for m in ms}):
+        data, m = next((d, m) for d, m in zip(datas, ms, strict=True) if m["scene"] == scene)
+        fig, ax = plots.figure(2, height=3.0)
+        p = data.state["p"]
+        ax[0, 0].plot(p[:, 0], p[:, 1], color="k", lw=0.8)
+        ax[0, 0].plot(*p[0, :2], "o", color="magenta", label="start")
+        ax[0, 0].plot(*p[-1, :2], "o", color="cyan", label="end")
+        ax[0, 0].add_patch(plots.plt.Rectangle((HOLE_XY_M[0] - 0.0125, HOLE_XY_M[1] - 0.0125), 0.025, 0.025, fill=False,
+                                               ls="--", color="tab:blue", label="hole"))
+        ax[0, 0].set_aspect("equal")
+        ax[0, 0].set_xlabel("x [m]")
+        ax[0, 0].set_ylabel("y [m]")
+        ax[0, 0].legend(fontsize=7)
+        ax[1, 0].plot(data.t(data.state["seq"]), p[:, 2], color="k", lw=0.9)
+        ax[1, 0].axhline(BOX_TOP_Z_M, color="tab:blue", ls="--", lw=0.7)
+        ax[1, 0].set_xlabel("time [s]")
+        ax[1, 0].set_ylabel("peg tip z [m]")
+        for a in ax[:, 0]:
+            a.grid(True, alpha=0.3)
+        ax[0, 0].set_title(f"{m['scene']}: contact friction {m['friction_contact']:g}", fontsize=9)
+        out.append(plots.save(fig, outdir / f"{scene}_path.png"))
+    return out
+
+
+PEG = Experiment("peg_in_hole", "Peg-in-hole with a spiral search", "Figures 5.11/5.12", " ".join(__doc__.split()),
+                 sessions, analyse, summarise, plot)
+
+
+def _friction_sessions(options: Options) -> list[Session]:
+    from dataclasses import replace
+
+    return sessions(replace(options, friction=True))
+
+
+PEG_FRICTION = Experiment("peg_in_hole_friction", "Peg-in-hole with joint friction on (future work 7.1)",
+                          "Figure 5.12 (real robot), discussion 6.1", "The peg-in-hole scenario with the joints' Coulomb, "
+                          "viscous and stiction terms on, beside the thesis' real search (about twice as long).",
+                          _friction_sessions, analyse, summarise, plot)
