@@ -112,6 +112,15 @@ def test_out_of_reach_is_stable_and_the_estimate_explains_itself(root):
     assert s["sigma_min"] < 0.05 and s["reliable_share"] < 0.5  # stretched: flagged, not trusted
 
 
+def test_peg_is_inserted_after_contact_and_a_spiral_search(root):
+    doc = run(root, "peg_in_hole")["document"]
+    assert doc["passed"], doc["checks"]
+    s = doc["sessions"][0]
+    assert s["inserted"] and 0.0 < s["contact_s"] < 1.0 < s["inserted_s"]  # the search started at 1 s
+    assert s["depth_final_m"] >= 0.015 and 0.0 < s["start_offset_m"] <= 0.01
+    assert doc["metrics"]["peg"]["success_rate"] == 1.0
+
+
 def test_delay_shrinks_or_keeps_the_stable_stiffness(root):
     doc = run(root, "delay")["document"]
     assert doc["passed"], doc["checks"]

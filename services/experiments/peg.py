@@ -114,7 +114,9 @@ def plot(datas: list[SessionData], ms: list[dict[str, Any]], outdir: Path) -> li
         ax[0, 0].plot(*p[0, :2], "o", color="magenta", label="start")
         ax[0, 0].plot(*p[-1, :2], "o", color="cyan", label="end")
         ax[0, 0].add_patch(plots.plt.Rectangle((HOLE_XY_M[0] - 0.0125, HOLE_XY_M[1] - 0.0125), 0.025, 0.025, fill=False,
-                                               ls="--", color="tab:blue", label="hole"))
+                                               ls="--", color="tab:blue", label="hole (25 mm)"))
+        ax[0, 0].add_patch(plots.plt.Rectangle((HOLE_XY_M[0] - 0.0025, HOLE_XY_M[1] - 0.0025), 0.005, 0.005, fill=False,
+                                               ls=":", color="tab:green", label="where the peg's axis fits"))
         ax[0, 0].set_aspect("equal")
         ax[0, 0].set_xlabel("x [m]")
         ax[0, 0].set_ylabel("y [m]")
