@@ -79,7 +79,7 @@ def plot(datas: list[SessionData], ms: list[dict[str, Any]], outdir: Path) -> li
                         label=f"moving average of {MOVING_AVERAGE}")
         ax[row, 0].axhspan(*THESIS_MS, color="tab:blue", alpha=0.15, label="thesis 0.9-1.0 ms")
         ax[row, 0].set_ylabel(label)
-        ax[row, 0].legend(fontsize=7)
+        ax[row, 0].legend(loc="upper right", fontsize=7)
         ax[row, 0].grid(True, alpha=0.3)
     ax[1, 0].set_xlabel("robot time [s]")
     return [plots.save(fig, outdir / "computation_time.png")]

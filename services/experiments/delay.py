@@ -110,7 +110,7 @@ def plot(datas: list[SessionData], ms: list[dict[str, Any]], outdir: Path) -> li
         ax[0, 0].plot([float(d) for d in delays], [row[d] or 0.0 for d in delays], marker="o", label=design)
     ax[0, 0].set_xlabel("command delay [ms]")
     ax[0, 0].set_ylabel("largest stable K [N/m]")
-    ax[0, 0].legend(fontsize=8)
+    ax[0, 0].legend(loc="upper right", fontsize=8)
     ax[0, 0].grid(True, alpha=0.3)
     for data, m in zip(datas, ms, strict=True):
         if m["damping_design"] == "inertia":
@@ -120,7 +120,7 @@ def plot(datas: list[SessionData], ms: list[dict[str, Any]], outdir: Path) -> li
     ax[0, 1].set_ylim(-20, 120)
     ax[0, 1].set_xlabel("time [s]")
     ax[0, 1].set_ylabel("x step response [mm] (inertia damping)")
-    ax[0, 1].legend(fontsize=5, ncol=2)
+    ax[0, 1].legend(loc="upper right", fontsize=5, ncol=2)
     ax[0, 1].grid(True, alpha=0.3)
     return [plots.save(fig, outdir / "delay_stability.png")]
 

@@ -87,7 +87,7 @@ def plot(datas: list[SessionData], ms: list[dict[str, Any]], outdir: Path) -> li
     ax[0, 0].set_xlabel("time [s]")
     ax[0, 0].set_ylabel("joint angle [rad]")
     ax[0, 0].set_title("joint configuration (Figure 5.8b); dashed: nullspace stiffness set to 10 N m/rad", fontsize=9)
-    ax[0, 0].legend(fontsize=7, ncol=7)
+    ax[0, 0].legend(loc="upper right", fontsize=7, ncol=7)
     ax[0, 0].grid(True, alpha=0.3)
     out.append(plots.save(fig, outdir / "nullspace_joints.png"))
     return out

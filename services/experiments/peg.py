@@ -120,7 +120,7 @@ def plot(datas: list[SessionData], ms: list[dict[str, Any]], outdir: Path) -> li
         ax[0, 0].set_aspect("equal")
         ax[0, 0].set_xlabel("x [m]")
         ax[0, 0].set_ylabel("y [m]")
-        ax[0, 0].legend(fontsize=7)
+        ax[0, 0].legend(loc="upper right", fontsize=7)
         ax[1, 0].plot(data.t(data.state["seq"]), p[:, 2], color="k", lw=0.9)
         ax[1, 0].axhline(BOX_TOP_Z_M, color="tab:blue", ls="--", lw=0.7)
         ax[1, 0].set_xlabel("time [s]")

@@ -146,7 +146,7 @@ def plot(datas: list[SessionData], ms: list[dict[str, Any]], outdir: Path) -> li
     t = data.t(data.status["seq"])
     ax[2, 0].plot(t, data.status["stiffness_nullspace"], color="k", lw=0.9, label="nullspace [N m/rad]")
     ax[2, 0].plot(t, data.status["stiffness"][:, 0] / 100.0, color="tab:red", lw=0.9, label="translational / 100 [N/m]")
-    ax[2, 0].legend(fontsize=7)
+    ax[2, 0].legend(loc="upper right", fontsize=7)
     ax[3, 0].semilogy(t_ft, data.ft["sigma_min"], color="k", lw=0.9)
     ax[3, 0].set_ylabel("sigma_min of J")
     for a in ax[:, 0]:

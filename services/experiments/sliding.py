@@ -103,7 +103,7 @@ def plot(datas: list[SessionData], ms: list[dict[str, Any]], outdir: Path) -> li
             a.grid(True, alpha=0.3)
     ax[0, 0].set_ylabel("F_z [N] (robot on table)")
     ax[1, 0].set_ylabel("z [mm]")
-    ax[0, 0].legend(fontsize=7)
+    ax[0, 0].legend(loc="upper right", fontsize=7)
     return [plots.save(fig, outdir / "sliding.png")]
 
 
