@@ -93,9 +93,12 @@ def plot(datas: list[SessionData], ms: list[dict[str, Any]], outdir: Path) -> li
     fig, ax = plots.figure(2, len(datas), width=3.2 * len(datas), height=2.6)
     for col, (data, m) in enumerate(zip(datas, ms, strict=True)):
         t_ft, t_tr, t_st = data.t(data.ft["seq"]), data.t(data.truth["seq"]), data.t(data.state["seq"])
-        ax[0, col].plot(t_st, -data.status["wrench_commanded"][:, 2], color="k", lw=1.0, label="commanded")
+        # The commanded wrench is what the robot applies; the estimate and the contact are what acts on the robot.
+        ax[0, col].plot(t_st, data.status["wrench_commanded"][:, 2], color="k", lw=1.0, label="commanded")
         ax[0, col].plot(t_ft, -data.ft["wrench"][:, 2], color="tab:red", lw=0.8, label="estimated")
-        ax[0, col].plot(t_tr, -data.truth["contact"][:, 2], color="tab:blue", lw=0.6, ls=":", label="contact (sim)")
+        n = 20  # the contact solver's force jitters from step to step while sliding: a 20 ms mean
+        contact = np.convolve(-data.truth["contact"][:, 2], np.ones(n) / n, mode="same")
+        ax[0, col].plot(t_tr, contact, color="tab:blue", lw=0.8, ls=":", label="contact (sim, 20 ms mean)")
         ax[0, col].set_title(f"{m['force_commanded_n']:g} N", fontsize=9)
         ax[1, col].plot(t_st, data.state["p"][:, 2] * 1e3, color="k", lw=0.9)
         ax[1, col].set_xlabel("time [s]")
