@@ -33,6 +33,8 @@ from common.robot_model import (
     SimOptions,
     load_mujoco,
 )
+from services.gateway.delay import command_delay
+from services.gateway.friction import joint_friction
 
 SOURCE = "gateway"
 
@@ -74,6 +76,8 @@ class SimRobot:
         self.tool_body = self.model.body(TOOL_BODY).id
         self._robot_bodies = {self.model.body(n).id for n in (*LINK_NAMES, TOOL_BODY)}
         self.gravity_compensation = self.config.gravity_compensation
+        self.friction = joint_friction(self.config.joint_friction, self.model, self.vadr)
+        self.delay = command_delay(self.config.command_delay)
         self.seq = 0
         self.tau_commanded = np.zeros(7)
         self._tau_external = np.zeros(7)
@@ -195,6 +199,7 @@ class SimRobot:
         # their per-call overhead.
         tau = np.minimum(np.maximum(np.asarray(tau_overlay_nm, dtype=float), self._torque_lower_nm), TORQUE_LIMIT_NM)
         np.copyto(tau, 0.0, where=np.isnan(tau))
+        tau = self.delay(tau) if self.delay else tau
         self.tau_commanded[:] = tau
         if self._pending_perturbations:
             self._start_pending_perturbations()
@@ -203,6 +208,8 @@ class SimRobot:
             # ctrlrange is the torque limit: MuJoCo clamps the sum of gravity compensation and overlay.
             self.data.ctrl[:] = total
             self._apply_perturbation()
+            if self.friction:
+                self.friction.update(self.data.qvel[self.vadr])
             mujoco.mj_step(self.model, self.data)
         self.seq += 1
         # Kinematics at the new state, so that state and truth describe the same instant.
