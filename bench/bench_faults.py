@@ -56,7 +56,7 @@ class Launch:
         self._cond = threading.Condition()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "services.impctl", "up", "--port", str(port), "--state-dir", str(workdir / "state"),
-             "--recordings", str(workdir / "rec"), "--json", "--no-echo", *args],
+             "--recordings", str(workdir / "rec"), "--json", "--no-echo", "--no-foxglove", *args],
             cwd=REPO, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -153,7 +153,7 @@ def _wait_tokens(endpoint: str, since: float, timeout_s: float) -> tuple[dict[st
     seen: dict[str, float] = {}
     try:
         deadline = time.monotonic() + timeout_s
-        while len(seen) < len(SERVICES) and time.monotonic() < deadline:
+        while not set(SERVICES) <= set(seen) and time.monotonic() < deadline:
             for key in bus.alive("lab/iiwa/@alive/*", timeout_s=0.5):
                 seen.setdefault(key.rsplit("/", 1)[-1], time.monotonic() - since)
             time.sleep(0.05)

@@ -17,7 +17,8 @@ SECONDS = {"lockstep": 35.0, "realtime": 25.0}
 def test_soak(tmp_path, mode):
     r = soak(tmp_path, mode, SECONDS[mode], sample_s=1.0)
     assert r["up_exit_code"] == 0 and not r["restarts"], r["restarts"]
-    assert set(r["processes"]) == {"router", "recorder", "gateway", "controller", "trajectory", "ft_estimator"}
+    # The default launch: the robot process (gateway) runs the controller, trajectory and FT estimator too.
+    assert set(r["processes"]) == {"router", "recorder", "gateway"}
     for name, p in r["processes"].items():
         assert p["rss_growth"] is not None, (name, p)
         if name == "recorder" and r["recorder_max_backlog"] > BACKLOG_KEPT_UP:

@@ -145,10 +145,13 @@ def _secure(args: argparse.Namespace, env: dict[str, str], deployment) -> None:
         secrets = ensure_secrets(secrets_dir(args), hosts=(args.bind,))
     except SecretsError as exc:
         raise CliError(str(exc)) from None
+    if FOXGLOVE_SERVICE in deployment.services:
+        # The secured router's access control has no role for the live view yet: it is left out, and said so.
+        without(deployment, [FOXGLOVE_SERVICE])
+        print("impctl up: the Foxglove live view is left out of a secured launch (the access control has no role "
+              "for it yet)", file=sys.stderr, flush=True)
     # The composed robot process (the compose service "gateway") runs the controller too: it is the user "robot".
-    # The Foxglove live view sets gains and sends goals for the person at it (on loopback): an operator.
     users = {"gateway": "robot"} if getattr(args, "layout", "split") == "composed" else {}
-    users[FOXGLOVE_SERVICE] = "operator"
     for name, spec in deployment.services.items():
         user = users.get(name, name)
         if user in USERS:  # a service without a user of its own gets the viewer's rights (nothing it may send)
