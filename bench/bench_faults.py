@@ -260,7 +260,10 @@ def router_and_recorder_kill(workdir: Path, mode: str = "lockstep") -> dict:
     port = free_port()
     secure = mode == "realtime"
     endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{port}"
-    args = ["--mode", mode] + (["--secure", "--config-dir", str(_realtime_config(workdir))] if secure else [])
+    # Realtime runs split and secured: every sample crosses the router, so the gateway must hold through its outage
+    # (in the composed layout the control loop never leaves the robot process and an outage does not reach it).
+    args = ["--mode", mode] + (["--secure", "--layout", "split", "--config-dir", str(_realtime_config(workdir))]
+                               if secure else [])
     launch = Launch(workdir, port, *args)
     bus = None
     r: dict = {"mode": mode, "secure": secure, "rate_hz": REALTIME_RATE_HZ if secure else None}
