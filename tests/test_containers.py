@@ -29,7 +29,8 @@ from tests.procs import ROOT, free_port, readme_zenoh_session
 BASE = "localhost/impedance-stack-base:bookworm"
 TAG = "citest"
 IMAGE = f"localhost/impedance-stack:{TAG}"
-SERVICES = ("router", "recorder", "gateway", "controller", "trajectory", "ft_estimator")
+SERVICES = ("router", "recorder", "gateway")
+"""The default (composed) layout: the gateway's container runs the controller, trajectory and FT estimator too."""
 CONTAINERS_CONF = """[containers]
 default_ulimits = ["nofile=20000:20000", "nproc=4096:4096"]
 
@@ -101,7 +102,7 @@ def _wait_healthy(env: dict[str, str], project: str, timeout_s: float) -> dict[s
 
 def _remove_project(env: dict[str, str], project: str) -> None:
     """Whatever ``down`` left of the test's project: its containers (dependents first) and its network."""
-    for service in ("fri_mock", *reversed(SERVICES)):
+    for service in ("fri_mock", "foxglove", "ft_estimator", "trajectory", "controller", *reversed(SERVICES)):
         subprocess.run(["podman", "rm", "-f", "-t", "5", f"{project}_{service}_1"], env=env, capture_output=True, timeout=120)
     subprocess.run(["podman", "network", "rm", "-f", f"{project}_default"], env=env, capture_output=True, timeout=120)
 
