@@ -64,6 +64,22 @@ def _growth(samples: list[tuple[float, int, int]], warm_s: float) -> dict:
             "fds_end": median([s[2] for s in after[-3:]])}
 
 
+def _outbox_dropped(files: list[Path]) -> int:
+    """Puts the robot process dropped on a congested transport, as its ``bus_outbox_dropped`` events recorded them
+    (each carries the running total as its ``seq``): the gaps a recording may have without a loss going unsaid."""
+    from services.playback.source import open_recording
+
+    total = 0
+    for path in files:
+        with open_recording(path) as recording:
+            ids = [c.id for c in recording.channels.values() if c.relative_key == "events"]
+            for _, message in recording.messages(ids):
+                event = json.loads(message.data)
+                if event.get("code") == "bus_outbox_dropped":
+                    total = max(total, int(event["seq"]))
+    return total
+
+
 def soak(workdir: Path, mode: str, seconds: float, sample_s: float = 2.0) -> dict:
     from bench_faults import Launch, States, _open_bus
     from bench_stack import free_port
@@ -121,6 +137,7 @@ def soak(workdir: Path, mode: str, seconds: float, sample_s: float = 2.0) -> dic
             entry["gaps"] += k["gaps"] or 0
             entry["missing"] += k["missing"] or 0
     r["keys"] = keys
+    r["outbox_dropped"] = _outbox_dropped(files)
     r["recording_mb_per_min"] = size / 1e6 / (duration_s / 60.0) if duration_s else None
     r["recording_duration_s"] = duration_s
     return r
@@ -137,7 +154,8 @@ def print_report(r: dict) -> None:
               + (f" ({100.0 * (c['missed'] or 0) / total:.1f} % missed)" if total else ""))
     print(f"recording {r['recording_mb_per_min']:.2f} MB per minute over {r['recording_duration_s']:.0f} s "
           f"({len(r['files'])} file(s)); the recorder's largest backlog {r.get('recorder_max_backlog')} messages; "
-          f"restarts during the run: {len(r['restarts'])}")
+          f"restarts during the run: {len(r['restarts'])}; puts the robot process dropped on a congested transport "
+          f"(its bus_outbox_dropped events): {r['outbox_dropped']}")
     print(f"{'key':28s} {'messages':>9s} {'gaps':>5s} {'missing':>8s}")
     for key, k in sorted(r["keys"].items()):
         print(f"{key:28s} {k['messages']:9d} {k['gaps']:5d} {k['missing']:8d}")

@@ -14,12 +14,14 @@
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
 from common.bus import Bus, LocalBus
 from common.codec import InvalidMessage, decode, encode
 from common.config import StackConfig
+from common.events import EventSink
 from common.keys import Keys
 from common.messages import ControllerStatus, Event, JointTorqueCommand, RobotState, SimTruth, TrajectoryStatus
 from common.robot_model import load_pinocchio
@@ -147,9 +149,28 @@ class RobotProcess:
         # Lockstep waits for every participant anyway: publish on zenoh inline, which also paces the loop to what
         # the transport takes. On a clock (realtime, FRI) the control loop must never wait for the transport.
         deferred = config.gateway.mode == "realtime" or config.gateway.backend == "fri"
-        self.bus = BridgedBus(remote, deferred=deferred)
+        self.bus = BridgedBus(remote, deferred=deferred, on_outbox_drop=self._outbox_dropped)
+        self._events = EventSink(self.bus, keys, "robot_process")
+        self._drop_reported_at_s = -1e9
+        self._reporting = False
         self.composition = Composition(self.bus, config)
         self.names = self.composition.names
+
+    DROP_REPORT_PERIOD_S = 1.0
+
+    def _outbox_dropped(self, total: int) -> None:
+        """Say that puts to zenoh were dropped (a congested transport), at most once a second: a recording's gap is
+        then explained by the count, and the control loop is not slowed by the report."""
+        now_s = time.monotonic()
+        if self._reporting or now_s - self._drop_reported_at_s < self.DROP_REPORT_PERIOD_S:
+            return
+        self._reporting, self._drop_reported_at_s = True, now_s
+        try:
+            self._events.emit("warning", "bus_outbox_dropped",
+                              f"{total} message(s) to zenoh dropped in all: the transport is congested (a subscriber "
+                              "such as the recorder does not keep up); the control loop goes on", seq=total)
+        finally:
+            self._reporting = False
 
     def start(self) -> None:
         self.composition.start()

@@ -165,6 +165,64 @@ def test_the_bridge_delivers_inputs_from_outside_during_a_long_delivery_in_order
         bus.close()
 
 
+def test_samples_from_outside_keep_their_order_when_a_delivery_starts_between_them():
+    """An input and the clock ack after it arrive from zenoh; the first waits in the inbox when a delivery starts
+    on the control loop's thread, and the second arrives during that delivery: it must not overtake the first
+    (else the gateway steps before the input is applied, and the session differs from the split layout's)."""
+    remote = _Remote()
+    bus = BridgedBus(remote)
+    bus._stop.set()  # hold the inbox thread, so the first sample stays in the inbox
+    bus._inbox_ready.set()
+    for thread in bus._threads:
+        thread.join(2)
+    order: list[bytes] = []
+    bus.subscribe("lab/iiwa/sim/perturb", lambda k, p: order.append(p))
+    bus.subscribe("lab/iiwa/clock/ack", lambda k, p: order.append(p))
+
+    def on_state(key, payload):
+        order.append(payload)
+        remote.inject("lab/iiwa/clock/ack", b"ack")  # arrives while this delivery runs
+
+    bus.subscribe("lab/iiwa/robot/state", on_state)
+    remote.inject("lab/iiwa/sim/perturb", b"perturb")
+    bus.publisher("lab/iiwa/robot/state")(b"state")
+    assert order == [b"state", b"perturb", b"ack"]
+
+
+def test_the_outbox_drops_the_oldest_puts_and_says_so():
+    """Deferred (a clock runs the loop): a stalled transport costs the loop nothing; beyond the outbox's limit the
+    oldest puts go, each counted and reported."""
+    release = threading.Event()
+    sent: list[bytes] = []
+
+    class Stalled(_Remote):
+        def publisher(self, key, *, control=False):
+            return lambda payload: (release.wait(5), sent.append(payload))
+
+    reports: list[int] = []
+    bus = BridgedBus(Stalled(), deferred=True, outbox_limit=10, on_outbox_drop=reports.append)
+    try:
+        put = bus.publisher("lab/iiwa/robot/state", control=True)
+        put(b"0")
+        deadline = time.monotonic() + 2
+        while bus._outbox and time.monotonic() < deadline:  # the outbox thread holds it, in the stalled transport
+            time.sleep(0.001)
+        t0 = time.monotonic()
+        for i in range(1, 40):
+            put(str(i).encode())
+        assert time.monotonic() - t0 < 0.5  # the loop never waited for the transport
+        release.set()
+        deadline = time.monotonic() + 2
+        while len(sent) < 11 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        # One put was in the transport's hands when it stalled; of the other 39 the newest 10 were kept.
+        assert sent == [b"0", *(str(i).encode() for i in range(30, 40))]
+        assert bus.outbox_dropped == 29 and reports == list(range(1, 30))
+    finally:
+        release.set()
+        bus.close()
+
+
 @pytest.mark.slow
 def test_fri_composed_at_1_ms_replies_carry_the_torque_of_their_own_state(tmp_path):
     from tests.test_fri_processes import ROBUST, Watch, free_udp_port

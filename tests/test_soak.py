@@ -35,7 +35,10 @@ def test_soak(tmp_path, mode):
     if mode == "lockstep":
         assert {k: v["gaps"] for k, v in keys.items() if v["gaps"]} == {}
     else:
-        # The gateway's own outputs are reliable whatever the commands do (late commands are counted, not lost).
-        assert keys["robot/state"]["gaps"] == 0 and keys["sim/truth"]["gaps"] == 0, keys
+        # The gateway's own outputs are reliable whatever the commands do (late commands are counted, not lost). On a
+        # loaded machine the recorder may not keep up, and then the robot process drops the oldest puts to zenoh
+        # rather than wait; each is counted in its bus_outbox_dropped events, so no gap goes unsaid.
+        lost = keys["robot/state"]["missing"] + keys["sim/truth"]["missing"]
+        assert lost <= r["outbox_dropped"], (lost, r["outbox_dropped"], keys)
         assert sum(r["cycles"].values()) > 1000
     assert r["recording_mb_per_min"] > 0.1

@@ -16,7 +16,9 @@ Threads: deliveries run on the thread that put first (the control loop, or the F
 from zenoh are handed to a small inbox thread unless a delivery is under way, which then takes them, so a
 long lockstep chain never runs on one of zenoh's threads. With ``deferred`` the zenoh side of every put
 is done by an outbox thread, so a congested transport (control keys block rather than drop) never delays
-the control loop; the outbox keeps at most ``outbox_limit`` puts and counts those it had to drop.
+the control loop; the outbox keeps at most ``outbox_limit`` puts (about 2.5 s of a 1 kHz robot's traffic) and
+counts those it had to drop, oldest first; ``on_outbox_drop`` is told of each (the robot process makes it an event,
+so that a gap in a recording is never silent).
 """
 
 from __future__ import annotations
@@ -33,7 +35,8 @@ Target = Callback | None
 
 
 class BridgedBus(LocalBus):
-    def __init__(self, remote: Bus, *, deferred: bool = False, outbox_limit: int = 5000) -> None:
+    def __init__(self, remote: Bus, *, deferred: bool = False, outbox_limit: int = 20000,
+                 on_outbox_drop: Callable[[int], None] | None = None) -> None:
         super().__init__()
         self.remote = remote
         self._lock = threading.Lock()
@@ -46,6 +49,7 @@ class BridgedBus(LocalBus):
         self._threads = [threading.Thread(target=self._inbox_loop, name="bus-inbox", daemon=True)]
         self.outbox_limit = outbox_limit
         self.outbox_dropped = 0
+        self.on_outbox_drop = on_outbox_drop
         self._outbox: collections.deque[tuple[Callable[[bytes], None], bytes]] | None = None
         if deferred:
             self._outbox = collections.deque()
@@ -95,6 +99,8 @@ class BridgedBus(LocalBus):
         if len(self._outbox) > self.outbox_limit:
             self._outbox.popleft()
             self.outbox_dropped += 1
+            if self.on_outbox_drop is not None:
+                self.on_outbox_drop(self.outbox_dropped)
         self._outbox_ready.set()
 
     def _outbox_loop(self) -> None:
@@ -118,6 +124,10 @@ class BridgedBus(LocalBus):
             if self._busy:
                 return  # the thread delivering now takes it, after what it has in hand
             self._busy = True
+        self._drain()
+
+    def _drain(self) -> None:
+        """Deliver the queue in order until it is empty; the caller has claimed ``_busy``."""
         try:
             while True:
                 with self._lock:
@@ -140,8 +150,12 @@ class BridgedBus(LocalBus):
         self.remote.subscribe(key_expr, lambda k, p: self._from_remote(k, p, callback), remote_only=True)
 
     def _from_remote(self, key: str, payload: bytes, target: Target) -> None:
+        # Samples from outside keep their order among themselves (an input, then the clock ack that follows it,
+        # must reach the gateway in that order): a delivery under way takes this one after any still in the inbox.
         with self._lock:
             if self._busy:
+                self._items.extend(self._inbox)
+                self._inbox.clear()
                 self._items.append((key, payload, target))
                 return
             self._inbox.append((key, payload, target))
@@ -151,8 +165,17 @@ class BridgedBus(LocalBus):
         while not self._stop.is_set():
             self._inbox_ready.wait(0.2)
             self._inbox_ready.clear()
-            while self._inbox and not self._stop.is_set():
-                self._deliver(*self._inbox.popleft())
+            while not self._stop.is_set():
+                with self._lock:
+                    if not self._inbox:
+                        break
+                    # Handed over whole and under the lock, so nothing from outside can overtake them.
+                    self._items.extend(self._inbox)
+                    self._inbox.clear()
+                    if self._busy:
+                        break  # the thread delivering now takes them, in order
+                    self._busy = True
+                self._drain()
 
     # -- queries and liveliness -----------------------------------------------------------------------
 
