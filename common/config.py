@@ -104,6 +104,9 @@ class GatewayConfig(Section, kw_only=True):
     """Realtime: share of the period the gateway waits for the command of the current state."""
     hold_stiffness_nm_rad: NonNegative = 50.0
     hold_damping_nm_s_rad: NonNegative = 5.0
+    torque_fade_s: Annotated[float, Meta(ge=0.0, le=1.0)] = 0.02
+    """Realtime: each switch between the controller's command, zero overlay (a missed step) and the hold torque
+    is a linear cross-fade over this time, never a step (0: switch at once)."""
     lockstep_participants: list[str] = msgspec.field(default_factory=list)
     """Services besides the controller whose ``clock/ack`` the lockstep gateway waits for every step."""
     lockstep_stall_warning_s: Positive = 2.0

@@ -189,6 +189,41 @@ def test_samples_from_outside_keep_their_order_when_a_delivery_starts_between_th
     assert order == [b"state", b"perturb", b"ack"]
 
 
+def test_a_zenoh_session_runs_callbacks_of_different_keys_in_arrival_order(tmp_path):
+    """An input and the ack after it, on two keys from one process: the receiving session's callbacks see them in
+    that order (zenoh-python's default, a thread per subscription, swapped them now and then under load)."""
+    stack = Stack(tmp_path)
+    sender = receiver = None
+    try:
+        stack.start("router")
+        sender = ZenohBus(BusConfig(endpoint=stack.endpoint), mode="client")
+        receiver = ZenohBus(BusConfig(endpoint=stack.endpoint), mode="client")
+        seen: list[tuple[str, int]] = []
+
+        def slow(key, payload):  # Python work in the callback, as a node's would be
+            seen.append((key.rsplit("/", 1)[-1], int(payload)))
+            sum(range(3000))
+
+        receiver.subscribe("lab/iiwa/sim/perturb", slow)
+        receiver.subscribe("lab/iiwa/clock/ack", slow)
+        time.sleep(0.5)
+        perturb = sender.publisher("lab/iiwa/sim/perturb", control=True)
+        ack = sender.publisher("lab/iiwa/clock/ack", control=True)
+        n = 2000
+        for i in range(n):
+            perturb(str(i).encode())
+            ack(str(i).encode())
+        deadline = time.monotonic() + 20
+        while len(seen) < 2 * n and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert seen == [(k, i) for i in range(n) for k in ("perturb", "ack")]
+    finally:
+        for bus in (sender, receiver):
+            if bus is not None:
+                bus.close()
+        stack.stop()
+
+
 def test_the_outbox_drops_the_oldest_puts_and_says_so():
     """Deferred (a clock runs the loop): a stalled transport costs the loop nothing; beyond the outbox's limit the
     oldest puts go, each counted and reported."""

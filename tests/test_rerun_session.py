@@ -48,9 +48,7 @@ def session(tmp_path_factory) -> Path:
     endpoint = f"tcp/127.0.0.1:{port}"
     up = subprocess.Popen([sys.executable, "-m", "services.impctl", "up", "--port", str(port), "--recordings",
                            str(tmp / "rec"), "--state-dir", str(tmp / "state"), "--json", "--no-echo",
-                           # Split: each input crosses zenoh to its service. The composed layout's re-run of the
-                           # controller diverged once at a config change, an open defect.
-                           "--layout", "split", "--no-foxglove"],
+                           "--no-foxglove"],
                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT, env=_env())
     pids: list[int] = []
     try:

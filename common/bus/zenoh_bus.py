@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
+import queue
 import re
 import socket
 import ssl
@@ -16,6 +18,7 @@ from common.bus.base import Bus, BusError, Callback, Publisher, QueryHandler
 from common.bus.credentials import Credentials, from_environment
 from common.config import BusConfig
 
+_log = logging.getLogger("bus")
 _log_started = False
 #: zenoh's own lines about a refused handshake: the bus says it once, in one line, with what to do.
 _LOG_FILTER = "error,zenoh_transport::unicast::establishment=off,zenoh::net::runtime::orchestrator=off"
@@ -111,7 +114,14 @@ def _tls_problem(sock: socket.socket, host: str, credentials: Credentials) -> st
 
 
 class ZenohBus(Bus):
-    """A zenoh session; callbacks run on zenoh's threads."""
+    """A zenoh session.
+
+    Subscriber callbacks run one at a time, in the order the samples arrived, on one dispatch thread per session.
+    (zenoh-python's default runs each subscription's callbacks on a thread of its own, so an input and the clock
+    ack sent after it by the same process could reach their callbacks the other way round, and a lockstep gateway
+    stepped before taking the input.) zenoh's network thread only queues each sample; the callbacks never hold it
+    up. Queryables keep zenoh's own threads: a handler may run while a subscriber callback waits on a get.
+    """
 
     def __init__(self, bus: BusConfig | None = None, *, mode: str | None = None, listen: list[str] | None = None) -> None:
         global _log_started
@@ -132,6 +142,8 @@ class ZenohBus(Bus):
         self._declared: list[object] = []
         self._lock = threading.Lock()
         self._closed = False
+        self._samples: queue.SimpleQueue[tuple[Callback, str, bytes] | None] = queue.SimpleQueue()
+        self._dispatcher: threading.Thread | None = None
 
     def _router_connected(self) -> bool:
         deadline = time.monotonic() + ROUTER_WAIT_S
@@ -160,11 +172,29 @@ class ZenohBus(Bus):
 
     def subscribe(self, key_expr: str, callback: Callback, *, remote_only: bool = False) -> None:
         """``remote_only``: samples from other sessions only (this session's own puts are not seen)."""
-        def on_sample(sample: zenoh.Sample) -> None:
-            callback(str(sample.key_expr), sample.payload.to_bytes())
+        samples = self._samples
 
+        def on_sample(sample: zenoh.Sample) -> None:  # on zenoh's network thread: queue it, nothing more
+            samples.put((callback, str(sample.key_expr), sample.payload.to_bytes()))
+
+        with self._lock:
+            if self._dispatcher is None:
+                self._dispatcher = threading.Thread(target=self._dispatch, name="zenoh-dispatch", daemon=True)
+                self._dispatcher.start()
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
-        self._declared.append(self.session.declare_subscriber(key_expr, on_sample, allowed_origin=origin))
+        handler = zenoh.handlers.Callback(on_sample, indirect=False)
+        self._declared.append(self.session.declare_subscriber(key_expr, handler, allowed_origin=origin))
+
+    def _dispatch(self) -> None:
+        while True:
+            item = self._samples.get()
+            if item is None:
+                return
+            callback, key, payload = item
+            try:
+                callback(key, payload)
+            except Exception:  # noqa: BLE001 - one bad callback must not end the delivery of every other sample
+                _log.exception("a callback for %s raised; the next samples are still delivered", key)
 
     def queryable(self, key: str, handler: QueryHandler, *, remote_only: bool = False) -> None:
         def on_query(query: zenoh.Query) -> None:
@@ -208,3 +238,7 @@ class ZenohBus(Bus):
                 pass
         self._declared.clear()
         self.session.close()
+        self._samples.put(None)  # the dispatcher ends after the samples already queued
+        dispatcher = self._dispatcher
+        if dispatcher is not None and dispatcher is not threading.current_thread():
+            dispatcher.join(timeout=2.0)

@@ -4,7 +4,8 @@
 has arrived; the step runs in the callback that completed it, so no thread hop is added. A kick thread
 re-sends the current state when nothing answered for a while (start-up, a restarted controller).
 ``realtime``: a pacing thread on an absolute schedule; each step waits up to ``command_window`` of the
-period for the command of the current state, then applies it, the previous state's, or holds.
+period for the command of the current state, then applies it, the previous state's, or holds; each switch
+between them is a short cross-fade (``TorqueFade``), never a torque step.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from common.events import EventSink
 from common.keys import Keys
 from common.messages import JointTorqueCommand, Perturbation, TickAck
 from services.gateway.sim_core import SOURCE, PerturbationRejected, SimRobot
+from services.gateway.torque_fade import TorqueFade
 from services.gateway.watchdog import CommandSupervisor
 from services.runtime import sleep_until
 
@@ -51,6 +53,7 @@ class GatewayNode:
         self.events = EventSink(bus, self.keys, SOURCE)
         self.participants = set(config.gateway.lockstep_participants)
         self.supervisor = CommandSupervisor(config.gateway.watchdog_timeout_s, 1.0 / config.gateway.control_rate_hz)
+        self._fade = TorqueFade(int(round(config.gateway.torque_fade_s * config.gateway.control_rate_hz)))
         # Re-entrant: on the in-process bus a command can arrive inside the gateway's own publish.
         self._lock = threading.RLock()
         self._cond = threading.Condition(self._lock)
@@ -155,7 +158,9 @@ class GatewayNode:
     def _hold_torque(self) -> np.ndarray:
         """Gravity compensation (by the robot) plus joint damping and a gentle pull to the hold pose."""
         q, dq = self.sim.q, self.sim.dq
-        return self.gateway.hold_stiffness_nm_rad * (self._hold_q - q) - self.gateway.hold_damping_nm_s_rad * dq
+        tau = self.gateway.hold_stiffness_nm_rad * (self._hold_q - q) - self.gateway.hold_damping_nm_s_rad * dq
+        # Where the robot does not compensate gravity itself, the controller did: the hold must take that over.
+        return tau if self.sim.gravity_compensation else tau + self.sim.gravity_torque()
 
     def _realtime_loop(self) -> None:
         period_ns = self.sim.period_ns
@@ -184,11 +189,11 @@ class GatewayNode:
                     self.events.emit("info", "watchdog_resume", "fresh commands again: control resumed",
                                      seq=seq, stamp_ns=self.sim.stamp_ns)
                 if decision.command is not None:
-                    tau = np.asarray(decision.command.tau_nm)
+                    tau = self._fade.apply("command", np.asarray(decision.command.tau_nm))
                 elif decision.hold:
-                    tau = self._hold_torque()
+                    tau = self._fade.apply("hold", self._hold_torque())
                 else:
-                    tau = np.zeros(7)  # a stale torque is never reapplied
+                    tau = self._fade.apply("zero", np.zeros(7))  # a stale torque is never reapplied: it fades out
                 self.sim.step(tau)
             k += 1
             next_deadline = start + k * period_ns
