@@ -16,7 +16,7 @@ from common.bounds import CONTROLLER_BOUNDS, OutOfBounds, saturate
 from common.codec import InvalidMessage, check_finite
 from common.keys import InvalidKeyName, check_name
 from common.messages import ControllerConfig, DampingDesign, JointVec, NullspaceProjector, Vec3, Vec4
-from common.robot_limits import TORQUE_LIMIT_NM
+from common.robot_limits import POSITION_LIMIT_RAD, TORQUE_LIMIT_NM
 
 #: Working pose for table tasks [rad]: TCP at about (0.55, 0, 0.40) m in the base frame with the tool
 #: pointing straight down, elbow up, all joints well inside their limits (Jacobian condition ~9).
@@ -267,8 +267,6 @@ class ControllerParams(Section, kw_only=True):
             except OutOfBounds as exc:
                 raise ValueError(str(exc)) from None
         if self.nullspace_target_rad is not None:
-            from common.robot_model import POSITION_LIMIT_RAD  # imported late: robot_model imports this module
-
             for i, (q, limit) in enumerate(zip(self.nullspace_target_rad, POSITION_LIMIT_RAD, strict=True)):
                 if abs(q) > limit:
                     raise ValueError(f"nullspace_target_rad[{i}] = {q:g} rad is outside the joint limits +-{limit:g} rad")
