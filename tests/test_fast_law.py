@@ -27,7 +27,8 @@ pytestmark = pytest.mark.skipif(not kernel.COMPILED, reason="numba is not instal
 MODEL = load_pinocchio()
 FAST = FastImpedanceLaw(MODEL)
 REFERENCE = ImpedanceLaw(MODEL)
-FIELDS = ("tau_nm", "position_tcp_base_m", "quat_tcp_base_wxyz", "pose_error", "damping_diag", "wrench_task_base")
+FIELDS = ("tau_nm", "position_tcp_base_m", "quat_tcp_base_wxyz", "pose_error", "damping_diag", "wrench_task_base",
+          "pose_error_true")
 OPTIONS = [(design, projector, coriolis, gravity) for design in ("inertia", "unit_mass")
            for projector in ("dynamic", "static") for coriolis in (True, False) for gravity in (True, False)]
 

@@ -28,7 +28,7 @@ from common.bounds import (
 )
 from common.codec import InvalidMessage, check_finite
 from common.config import ControllerParams
-from common.geometry import matrix_from_quat, orientation_error, quat_normalize
+from common.geometry import matrix_from_quat, quat_normalize
 from common.messages import (
     ControllerConfig,
     ControllerStatus,
@@ -320,8 +320,7 @@ class ImpedanceController:
         tau = guarded.tau_nm.tolist()
         header = {"seq": state.seq, "stamp_ns": state.stamp_ns, "source": SOURCE}
         # Saturation: the true (unclamped) error, and one event when a saturation lasts (see saturation.py).
-        error_true = np.concatenate((out.position_tcp_base_m - self._ref_filter.position_m,
-                                     orientation_error(out.quat_tcp_base_wxyz, self._ref_filter.quat_wxyz)))
+        error_true = out.pose_error_true
         causes = saturation_causes(error_true, p.error_clamp_translational_m, p.error_clamp_rotational_rad,
                                    self.joint_limits.joints_at_limit(q, barrier_gains), guarded.tau_nm,
                                    self.guard.torque_limit_nm)

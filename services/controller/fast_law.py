@@ -92,7 +92,8 @@ class FastImpedanceLaw(ImpedanceLaw):
         )
         out = self._out.copy()  # the caller keeps the output: fresh arrays, the buffer is reused next call
         return LawOutput(
-            out[0:7], out[7:10], out[10:14], out[14:20], out[20:26], out[26:32], g if gains.gravity else None
+            out[0:7], out[7:10], out[10:14], out[14:20], out[20:26], out[26:32], g if gains.gravity else None,
+            out[32:38],
         )
 
     # -- the construction check -------------------------------------------------------------------

@@ -26,6 +26,7 @@ import numpy as np
 import pinocchio as pin
 
 from common.robot_model import POSITION_LIMIT_RAD, TORQUE_LIMIT_NM
+from services.controller.kernel import near_a_limit
 
 #: A joint this close to its limit [rad] (or past it) is at its limit for the saturation watch, barrier or not.
 AT_LIMIT_RAD = 0.02
@@ -95,8 +96,8 @@ class JointLimitBarrier:
 
     def __call__(self, q_rad: np.ndarray, dq_rad_s: np.ndarray, gains: BarrierGains | None) -> BarrierOutput:
         """The barrier torque at ``q_rad``; ``gains`` None means avoidance is off."""
-        if gains is None or not np.any(penetration(q_rad, self.lower_rad, self.upper_rad, gains.zone_rad)):
-            return BarrierOutput(self._zero, False)
+        if gains is None or not near_a_limit(q_rad, self.lower_rad, self.upper_rad, gains.zone_rad):
+            return BarrierOutput(self._zero, False)  # outside every zone: exactly zero
         tau = barrier_torque(q_rad, dq_rad_s, self.lower_rad, self.upper_rad, self.torque_limit_nm, gains,
                              self.joint_inertia(q_rad))
         return BarrierOutput(tau, True)
@@ -106,9 +107,9 @@ class JointLimitBarrier:
         2.094 rad`` (joints numbered from 1). Near: in the inner quarter of the barrier's zone, where it pushes
         with more than half its peak; at least within ``AT_LIMIT_RAD``, the margin also used with avoidance off."""
         margin = max(AT_LIMIT_RAD, 0.25 * gains.zone_rad) if gains is not None else AT_LIMIT_RAD
+        if not near_a_limit(q_rad, self.lower_rad, self.upper_rad, margin):
+            return []  # the usual case, in one compiled pass
         to_upper, to_lower = self.upper_rad - q_rad, q_rad - self.lower_rad
-        if np.all((to_upper >= margin) & (to_lower >= margin)):
-            return []  # the usual case, without a Python loop
         found = []
         for i in np.flatnonzero((to_upper < margin) | (to_lower < margin)):
             side, limit, d = ("upper", self.upper_rad[i], to_upper[i]) if to_upper[i] < to_lower[i] else \

@@ -44,7 +44,8 @@ OUT_QUAT = (10, 14)
 OUT_ERROR = (14, 20)
 OUT_DAMPING = (20, 26)
 OUT_WRENCH = (26, 32)
-OUT_SIZE = 32
+OUT_ERROR_TRUE = (32, 38)
+OUT_SIZE = 38
 
 #: Layout of the scalar parameters.
 SCALAR_KN, SCALAR_ZN, SCALAR_DN_MIN, SCALAR_CLAMP_T, SCALAR_CLAMP_R, SCALAR_EPS = range(6)
@@ -192,7 +193,7 @@ def impedance_torque(J, Minv, nle, g, p, R, q, dq, p_ref, quat_ref, twist, wrenc
     Zn = scalars[SCALAR_ZN]
     eps = scalars[SCALAR_EPS]
 
-    # Pose and error e = (p - p_d, log(R R_d^T)), each part clamped in norm.
+    # Pose and error e = (p - p_d, log(R R_d^T)), each part clamped in norm (the unclamped one kept too).
     quat = np.empty(4)
     quat_from_rotation(R, quat)
     e = np.empty(6)
@@ -212,6 +213,8 @@ def impedance_torque(J, Minv, nle, g, p, R, q, dq, p_ref, quat_ref, twist, wrenc
     else:
         f = 2.0 * math.atan2(s, w) / s
         e[3], e[4], e[5] = x * f, y * f, z * f
+    for i in range(6):
+        out[OUT_ERROR_TRUE[0] + i] = e[i]  # before the clamp: the status reports both
     rot = e[3:]
     _clamp_norm3(e, scalars[SCALAR_CLAMP_T])
     _clamp_norm3(rot, scalars[SCALAR_CLAMP_R])
@@ -419,6 +422,25 @@ def torque_guard(tau, feedforward, has_feedforward, last, limit, step, out):
     return (1 if non_finite else 0) | (2 if rate_limited else 0) | (4 if torque_limited else 0)
 
 
+@_jit
+def near_a_limit(q, lower, upper, width):
+    """Whether some joint is within ``width`` [rad] of a position limit, or past it (the usual answer, no, in one
+    pass: the joint-limit barrier and the saturation watch ask every step)."""
+    for j in range(q.shape[0]):
+        if upper[j] - q[j] < width or q[j] - lower[j] < width:
+            return True
+    return False
+
+
+@_jit
+def any_at_limit(values, limits):
+    """Whether some ``|values[j]| >= limits[j]``."""
+    for j in range(values.shape[0]):
+        if abs(values[j]) >= limits[j]:
+            return True
+    return False
+
+
 def warm_up() -> None:
     """Compile (or load from the disk cache) the filter and guard kernels now, not at their first use in a step.
 
@@ -428,3 +450,5 @@ def warm_up() -> None:
     zeros = np.zeros(7)
     for has_feedforward in (False, True):
         torque_guard(zeros, zeros, has_feedforward, np.zeros(7), np.ones(7), 1.0, np.empty(7))
+    near_a_limit(zeros, zeros - 1.0, zeros + 1.0, 0.1)
+    any_at_limit(zeros, np.ones(7))

@@ -56,6 +56,8 @@ class LawOutput:
     wrench_task_base: np.ndarray
     tau_gravity_nm: np.ndarray | None
     """Model gravity torque when the controller compensates gravity (kept apart from ``tau_nm``)."""
+    pose_error_true: np.ndarray
+    """The pose error before the clamp (``pose_error`` is after it) [m, rad]."""
 
 
 def _quat_error(q: np.ndarray, q_d: np.ndarray) -> np.ndarray:
@@ -122,9 +124,10 @@ class ImpedanceLaw:
         # LOCAL_WORLD_ALIGNED: twist of the TCP point with base-frame axes, as mj_jacSite.
         J = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
 
+        e_true = np.concatenate((p - position_ref_base_m, _quat_error(quat, quat_ref_base_wxyz)))
         e = np.empty(6)
-        e[:3] = _clamp_norm(p - position_ref_base_m, gains.error_clamp_translational_m)
-        e[3:] = _clamp_norm(_quat_error(quat, quat_ref_base_wxyz), gains.error_clamp_rotational_rad)
+        e[:3] = _clamp_norm(e_true[:3], gains.error_clamp_translational_m)
+        e[3:] = _clamp_norm(e_true[3:], gains.error_clamp_rotational_rad)
         xdot = J @ dq
         if twist_ref_base is not None:
             xdot = xdot - twist_ref_base
@@ -166,4 +169,4 @@ class ImpedanceLaw:
             g = pin.computeGeneralizedGravity(model, data, q)
             if gains.coriolis:
                 tau += pin.nonLinearEffects(model, data, q, dq) - g
-        return LawOutput(tau, p.copy(), quat, e, np.diag(D).copy(), F, g if gains.gravity else None)
+        return LawOutput(tau, p.copy(), quat, e, np.diag(D).copy(), F, g if gains.gravity else None, e_true)

@@ -9,9 +9,12 @@ per step, and a cause that flickers on and off faster than ``hold_s`` neither st
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from common.messages import Event
+from services.controller.kernel import any_at_limit
 
 ENTER = "controller_saturated"
 EXIT = "controller_saturation_ended"
@@ -22,11 +25,14 @@ def saturation_causes(error_true: np.ndarray, clamp_translational_m: float, clam
     """What saturates the controller this step, as (kind, description) pairs; kinds ``error_clamp``,
     ``joint_limit`` and ``torque_limit``. ``error_true`` is the unclamped pose error [m, rad]."""
     causes = []
-    e_m, e_rad = float(np.linalg.norm(error_true[:3])), float(np.linalg.norm(error_true[3:]))
+    ex, ey, ez, rx, ry, rz = error_true.tolist()  # scalar maths: this runs every step
+    e_m, e_rad = math.sqrt(ex * ex + ey * ey + ez * ez), math.sqrt(rx * rx + ry * ry + rz * rz)
     if e_m > clamp_translational_m or e_rad > clamp_rotational_rad:
         causes.append(("error_clamp", f"pose error {e_m * 1e3:.0f} mm {np.degrees(e_rad):.1f} deg, clamped to "
                        f"{clamp_translational_m * 1e3:.0f} mm {np.degrees(clamp_rotational_rad):.1f} deg"))
     causes += [("joint_limit", text) for text in joints_at_limit]
+    if not any_at_limit(tau_nm, torque_limit_nm):
+        return causes
     at_torque_limit = np.flatnonzero(np.abs(tau_nm) >= torque_limit_nm)
     if at_torque_limit.size:
         causes.append(("torque_limit", "torque limit on joint " + ", ".join(
