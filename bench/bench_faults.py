@@ -342,6 +342,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mode", choices=["lockstep", "realtime", "both"], default="both")
     parser.add_argument("--json", metavar="OUT", help="also write the figures as JSON")
     args = parser.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # the finally blocks stop the children it started
     print(f"bench_faults: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
     results = []
     for mode in (("lockstep", "realtime") if args.mode == "both" else (args.mode,)):

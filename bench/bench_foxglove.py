@@ -16,6 +16,7 @@ import asyncio
 import gc
 import json
 import os
+import signal
 import sys
 import threading
 import time
@@ -148,6 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="fewer states (a smoke run)")
     parser.add_argument("--json", metavar="OUT", help="also write the figures as JSON")
     args = parser.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # the finally blocks stop the children it started
     n = 500 if args.quick else 3000
     print(f"bench_foxglove  {time.strftime('%Y-%m-%d %H:%M:%S')}  {'--quick' if args.quick else 'full run'}  "
           f"{os.cpu_count()} cores, {cpu_model()}, load {os.getloadavg()[0]:.2f}", flush=True)

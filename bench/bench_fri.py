@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -259,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="which layouts to run (default: both)")
     parser.add_argument("--duration", type=float, help="seconds per run (default: 15, 4 with --quick; the aim: 60)")
     args = parser.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # the finally blocks stop the children it started
     n = 2000 if args.quick else 10000
     duration = args.duration or (4.0 if args.quick else 15.0)
     load = os.getloadavg()

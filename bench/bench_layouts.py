@@ -345,6 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--realtime-s", type=float, help="seconds of each impctl up --mode realtime run (aim: 60)")
     parser.add_argument("--skip-up", action="store_true", help="leave out the impctl up runs (section 2's first half)")
     args = parser.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # the finally blocks stop the children it started
     quick = args.quick
     load = os.getloadavg()
     print(f"layouts benchmark: {os.cpu_count()} cores, load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, "
