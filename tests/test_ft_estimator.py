@@ -35,7 +35,7 @@ from common.robot_model import load_pinocchio
 from services.controller.core import ImpedanceController
 from services.ft_estimator.core import FtEstimator, Rejected
 from services.ft_estimator.filters import LowPass, deadband
-from services.ft_estimator.mapping import damping_for, wrench_from_torques
+from services.ft_estimator.mapping import damping_for, wrench_from_torques, wrench_from_torques_fast
 from services.gateway.sim_core import SimRobot
 
 PIN = load_pinocchio()
@@ -384,6 +384,44 @@ def test_robot_estimate_is_used_on_request_with_the_observer_beside_it():
 
 
 # -- parts ------------------------------------------------------------------------------------------
+
+
+def _jacobian(rng, singular_values):
+    """A 6 x 7 Jacobian with the given singular values (random singular vectors)."""
+    U = np.linalg.qr(rng.normal(size=(6, 6)))[0]
+    V = np.linalg.qr(rng.normal(size=(7, 7)))[0][:, :6]
+    return U @ np.diag(singular_values) @ V.T
+
+
+@pytest.mark.parametrize("sigma_min", [1.0, 0.3, 0.06, 0.04, 1e-3, 1e-6, 0.0])
+def test_the_compiled_mapping_equals_the_reference(sigma_min):
+    """The one-sided Jacobi kernel against LAPACK's SVD: wrench, singular values, damping and residual, on random
+    Jacobians from well conditioned to exactly singular, with and without damping."""
+    from services.ft_estimator import kernel
+
+    assert kernel.COMPILED
+    rng = np.random.default_rng(int(sigma_min * 1e6) + 7)
+    for _ in range(50):
+        s = np.sort(rng.uniform(0.2, 1.5, 6))[::-1]
+        s[-1] = sigma_min
+        J = _jacobian(rng, s)
+        tau = rng.normal(scale=5.0, size=7)
+        for damping_max in (0.05, 0.0):
+            fast = wrench_from_torques_fast(J, tau, 0.05, damping_max)
+            ref = wrench_from_torques(J, tau, 0.05, damping_max)
+            # The gain of the weakest direction is 1 / sigma_min undamped: the difference scales with it.
+            gain = 1.0 / max(sigma_min, damping_max, 1e-12) if (sigma_min > 0 or damping_max > 0) else 1.0
+            scale = 1e-13 * gain * gain * (1.0 + np.abs(tau).max())
+            if sigma_min == 0.0 and damping_max == 0.0:
+                # An unobservable direction is dropped by both; LAPACK leaves it at rounding size, not zero.
+                assert ref.sigma_min < 1e-14 and fast.sigma_min < 1e-14
+                continue
+            np.testing.assert_allclose(fast.wrench, ref.wrench, rtol=0, atol=max(scale, 1e-12))
+            assert fast.sigma_min == pytest.approx(ref.sigma_min, rel=1e-9, abs=1e-14)
+            assert fast.damping == pytest.approx(ref.damping, rel=1e-9, abs=1e-15)
+            assert fast.tau_residual_nm == pytest.approx(ref.tau_residual_nm, rel=1e-6, abs=1e-9)
+            if sigma_min > 1e-6:
+                assert fast.condition_number == pytest.approx(ref.condition_number, rel=1e-9)
 
 
 def test_mapping_is_exact_when_well_conditioned_and_bounded_at_a_singularity():

@@ -29,7 +29,7 @@ from common.config import FtParams
 from common.messages import Event, FtWrench, FtZero, RobotState
 from common.robot_model import TCP_SITE
 from services.ft_estimator.filters import LowPass, deadband
-from services.ft_estimator.mapping import wrench_from_torques
+from services.ft_estimator.mapping import wrench_from_torques_fast
 from services.ft_estimator.observer import MomentumObserver
 
 SOURCE = "ft_estimator"
@@ -207,7 +207,7 @@ class FtEstimator:
             tau_ext = tau_observer
             warmed = self._observed_s >= WARMUP_TIME_CONSTANTS / p.observer_gain_1_s
 
-        mapped = wrench_from_torques(J, tau_ext, p.damping_sigma_start, p.damping_max)
+        mapped = wrench_from_torques_fast(J, tau_ext, p.damping_sigma_start, p.damping_max)
         raw = mapped.wrench
         if not np.all(np.isfinite(raw)):
             # Cannot happen with finite inputs; if it ever does, never publish it and start the observer afresh.

@@ -10,8 +10,9 @@ would shrink a direction with sigma = 0.3 by 30%). Below ``sigma_start`` the dam
 ``lambda^2 = lambda_max^2 (1 - (sigma_min / sigma_start)^2)``, so the gain of any direction stays below
 ``1 / (2 lambda)`` and the estimate stays finite at an exact singularity. The quality figure is the
 condition number ``sigma_max / sigma_min``: joint-torque errors reach the wrench amplified by up to
-``1 / sigma_min``. One 6 x 7 SVD per step (tens of microseconds): the singular values are the
-quality figure, so they are needed anyway.
+``1 / sigma_min``. One 6 x 7 SVD per step: the singular values are the quality figure, so they are needed
+anyway. LAPACK's costs tens of microseconds from Python; the estimator runs the same maths as one compiled
+kernel (``kernel.py``, a one-sided Jacobi SVD) in a few.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from services.ft_estimator import kernel
 
 #: Condition numbers are capped here so that they stay finite (and encodable) at exact singularities.
 CONDITION_CAP = 1e12
@@ -44,7 +47,8 @@ def damping_for(sigma_min: float, sigma_start: float, damping_max: float) -> flo
 
 
 def wrench_from_torques(J: np.ndarray, tau_nm: np.ndarray, sigma_start: float, damping_max: float) -> Mapped:
-    """Map joint torques to the TCP wrench that best explains them (see the module docstring)."""
+    """Map joint torques to the TCP wrench that best explains them (see the module docstring). The readable
+    reference: the estimator runs ``wrench_from_torques_fast``, held to this in the tests."""
     U, s, Vt = np.linalg.svd(J, full_matrices=False)
     sigma_min, sigma_max = float(s[-1]), float(s[0])
     lam = damping_for(sigma_min, sigma_start, damping_max)
@@ -59,3 +63,14 @@ def wrench_from_torques(J: np.ndarray, tau_nm: np.ndarray, sigma_start: float, d
     r = tau_nm - J.T @ wrench
     residual = math.sqrt(float(r @ r))  # np.linalg.norm's value, without its per-call overhead
     return Mapped(wrench, float(condition), sigma_min, lam, residual)
+
+
+def wrench_from_torques_fast(J: np.ndarray, tau_nm: np.ndarray, sigma_start: float, damping_max: float) -> Mapped:
+    """``wrench_from_torques`` by the compiled kernel (``kernel.py``); the reference itself without numba."""
+    if not kernel.COMPILED:
+        return wrench_from_torques(J, tau_nm, sigma_start, damping_max)
+    out = np.empty(kernel.OUT_SIZE)
+    kernel.damped_wrench(J, tau_nm, sigma_start, damping_max, out)
+    sigma_min, sigma_max, lam, residual = out[6:].tolist()
+    condition = CONDITION_CAP if sigma_min * CONDITION_CAP <= sigma_max else sigma_max / sigma_min
+    return Mapped(out[:6], condition, sigma_min, lam, residual)
