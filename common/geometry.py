@@ -23,6 +23,8 @@ arrays), return new float64 arrays and never mutate their inputs.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -339,6 +341,20 @@ def orientation_error(q_measured: ArrayLike, q_desired: ArrayLike) -> FloatArray
     if q_err[0] < 0.0:
         q_err = -q_err
     return quat_log(q_err)
+
+
+def rotation_angle_between(q_a: ArrayLike, q_b: ArrayLike) -> float:
+    """``||orientation_error(q_a, q_b)||`` [rad], in [0, pi], by scalar maths (a per-step check's cost).
+
+    The angle of ``q_a * conj(q_b)`` is ``2 atan2(|u|, |w|)``; atan2 of the unnormalised product gives the same
+    angle as of the normalised one, so neither input needs normalising (zero quaternions still give 0)."""
+    aw, ax, ay, az = (float(v) for v in q_a)
+    bw, bx, by, bz = (float(v) for v in q_b)
+    w = aw * bw + ax * bx + ay * by + az * bz
+    x = -aw * bx + ax * bw - ay * bz + az * by
+    y = -aw * by + ax * bz + ay * bw - az * bx
+    z = -aw * bz - ax * by + ay * bx + az * bw
+    return 2.0 * math.atan2(math.sqrt(x * x + y * y + z * z), abs(w))
 
 
 def slerp(q0: ArrayLike, q1: ArrayLike, s: float) -> FloatArray:

@@ -484,3 +484,18 @@ def test_rejects_wrong_shapes():
         se3_log(np.eye(3))
     with pytest.raises(ValueError):
         transform_wrench(np.eye(4), [1.0, 2.0, 3.0])
+
+
+def test_rotation_angle_between_is_the_norm_of_the_orientation_error():
+    from common.geometry import orientation_error, rotation_angle_between
+
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        a, b = rng.normal(size=4), rng.normal(size=4)
+        scale = rng.uniform(0.1, 10.0)  # unnormalised inputs give the same angle
+        expected = float(np.linalg.norm(orientation_error(a, b)))
+        assert rotation_angle_between(scale * a, b) == pytest.approx(expected, abs=1e-12)
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    assert rotation_angle_between(q, q) == 0.0
+    assert rotation_angle_between([0.0, 0.0, 0.0, 1.0], q) == pytest.approx(np.pi)  # half a turn
+    assert rotation_angle_between(-q, q) == 0.0  # q and -q are one orientation

@@ -29,7 +29,7 @@ from common.bounds import (
 )
 from common.codec import InvalidMessage, check_finite
 from common.config import TrajectoryParams
-from common.geometry import matrix_from_quat, orientation_error, quat_multiply, quat_normalize
+from common.geometry import matrix_from_quat, quat_multiply, quat_normalize, rotation_angle_between
 from common.messages import (
     TRAJECTORY_END_STATES,
     Event,
@@ -359,8 +359,7 @@ class TrajectoryGenerator:
         offset = target_position - base.position_m  # the overlay's share of the reference
         # |x| as sqrt(x . x), what np.linalg.norm computes for a vector, without its per-call overhead.
         d_p = measured_p - (plan.p_goal + offset)
-        d_r = orientation_error(measured_q, plan.q_goal)
-        err_p, err_r = math.sqrt(float(d_p @ d_p)), math.sqrt(float(d_r @ d_r))
+        err_p, err_r = math.sqrt(float(d_p @ d_p)), rotation_angle_between(measured_q, plan.q_goal)
         if elapsed >= plan.duration_s:
             if a.cancelling:
                 self._finish("cancelled", "stopped within the limits")
