@@ -152,19 +152,20 @@ class RobotProcess:
         self.bus = BridgedBus(remote, deferred=deferred, on_outbox_drop=self._outbox_dropped)
         self._events = EventSink(self.bus, keys, "robot_process")
         self._drop_reported_at_s = -1e9
+        self._drops_reported = 0
         self._reporting = False
         self.composition = Composition(self.bus, config)
         self.names = self.composition.names
 
     DROP_REPORT_PERIOD_S = 1.0
 
-    def _outbox_dropped(self, total: int) -> None:
-        """Say that puts to zenoh were dropped (a congested transport), at most once a second: a recording's gap is
-        then explained by the count, and the control loop is not slowed by the report."""
+    def _outbox_dropped(self, total: int, *, final: bool = False) -> None:
+        """Say that puts to zenoh were dropped (a congested transport), at most once a second and once more at the
+        end: a recording's gaps are then explained by the count, and the control loop is not slowed by reports."""
         now_s = time.monotonic()
-        if self._reporting or now_s - self._drop_reported_at_s < self.DROP_REPORT_PERIOD_S:
+        if self._reporting or (not final and now_s - self._drop_reported_at_s < self.DROP_REPORT_PERIOD_S):
             return
-        self._reporting, self._drop_reported_at_s = True, now_s
+        self._reporting, self._drop_reported_at_s, self._drops_reported = True, now_s, total
         try:
             self._events.emit("warning", "bus_outbox_dropped",
                               f"{total} message(s) to zenoh dropped in all: the transport is congested (a subscriber "
@@ -177,7 +178,9 @@ class RobotProcess:
 
     def stop(self) -> None:
         self.composition.stop()
-        self.bus.close()  # the bridge's threads end with the nodes
+        if self.bus.outbox_dropped > self._drops_reported:
+            self._outbox_dropped(self.bus.outbox_dropped, final=True)
+        self.bus.close()  # the bridge's threads end with the nodes (the outbox is sent first)
 
 
 def robot_process(remote: Bus, config: StackConfig) -> RobotProcess:

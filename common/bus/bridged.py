@@ -25,10 +25,14 @@ from __future__ import annotations
 
 import collections
 import threading
+import time
 from collections.abc import Callable
 
 from common.bus.base import Bus, Callback, Publisher, QueryHandler, key_matches
 from common.bus.local import LocalBus
+
+OUTBOX_DRAIN_S = 1.0
+"""At close, how long the outbox may take to send what it still holds."""
 
 Target = Callback | None
 """One subscriber (a sample from zenoh, for the subscription it came through), or None: all that match."""
@@ -201,6 +205,11 @@ class BridgedBus(LocalBus):
         """Stop the threads and close both sides (the zenoh session too)."""
         if self._stop.is_set():
             return
+        if self._outbox is not None:
+            deadline = time.monotonic() + OUTBOX_DRAIN_S  # what the loop published last still goes out
+            while self._outbox and time.monotonic() < deadline:
+                self._outbox_ready.set()
+                time.sleep(0.005)
         self._stop.set()
         self._inbox_ready.set()
         if self._outbox is not None:
