@@ -6,6 +6,9 @@ import re
 from dataclasses import dataclass
 
 _NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
+REPLAY_NS = "replay"
+"""The namespace replays go to (``impctl replay --remap lab=replay``): no robot runs there, so nothing replayed into it
+can drive an arm; the secured router lets the ``replay`` user publish nowhere else."""
 
 
 class InvalidKeyName(ValueError):
@@ -54,6 +57,12 @@ class Keys:
     @property
     def controller_config(self) -> str:
         return self.key("controller", "config")
+
+    @property
+    def controller_effective_config(self) -> str:
+        """Read-only: a get answers the effective config and ignores any payload (``controller/config`` takes a get
+        with a payload as an update, so access control could not let a viewer read it without letting them set it)."""
+        return self.key("controller", "effective_config")
 
     @property
     def controller_status(self) -> str:

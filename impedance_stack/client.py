@@ -307,8 +307,9 @@ class Robot:
         return sorted(key.rsplit("/", 1)[-1] for key in self.bus.alive(self.keys.alive_all, timeout_s=timeout_s))
 
     def effective_config(self) -> ControllerConfig | None:
-        """The controller's effective config (a get without payload), or ``None`` if none answered."""
-        for _, payload, ok in self.bus.get(self.keys.controller_config, timeout_s=self.timeout_s):
+        """The controller's effective config, or ``None`` if none answered. Read on the read-only key, which a viewer
+        may get on a secured router (a get on ``controller/config`` is an operator's: with a payload it is an update)."""
+        for _, payload, ok in self.bus.get(self.keys.controller_effective_config, timeout_s=self.timeout_s):
             if ok:
                 try:
                     return decode(payload, ControllerConfig)
@@ -320,7 +321,7 @@ class Robot:
         """The controller's effective config; ``NoAnswer`` when no controller answers."""
         config = self.effective_config()
         if config is None:
-            raise NoAnswer(f"no controller answered on {self.keys.controller_config}: {START_HINT}")
+            raise NoAnswer(f"no controller answered on {self.keys.controller_effective_config}: {START_HINT}")
         return config
 
     def event_queue(self) -> Subscription:

@@ -1,7 +1,8 @@
 """The controller's thin node: binds the core to the bus.
 
 Reads ``robot/state`` and the inputs ``controller/{config,reference,wrench}``; writes ``robot/command``,
-``controller/status`` and ``events``; answers gets on ``controller/config`` with the effective values.
+``controller/status`` and ``events``; answers gets on ``controller/config`` with the effective values, and on
+``controller/effective_config`` (read-only: any payload is ignored, so access control can let viewers read it).
 The law runs inside the state callback: no thread hop between a state and its command.
 """
 
@@ -45,6 +46,8 @@ class ControllerNode:
             # A get without payload reads the current value; with one it submits it and confirms (lockstep scripts
             # wait for that before they go on).
             serve_input(bus, key, self._submit, self._current)
+        # Read-only twin of the config key: a payload here is never an update (nothing subscribes to this key either).
+        bus.queryable(self.keys.controller_effective_config, lambda key, payload: self._current(self.keys.controller_config))
         bus.subscribe(self.keys.state, self._on_state)
         bus.declare_token(self.keys.alive(SOURCE))
 

@@ -9,8 +9,8 @@ transforms, the wrench arrows and (when due, or when a viewer subscribes) the ge
 only while a viewer subscribes to them. Inputs sent by a confirming get (``impctl``, scripts) are seen through
 the recorder's query tap (``services.recorder.taps``, ``TAPPED_INPUTS``) and logged on their key's channel.
 
-Foxglove parameters ``controller/<field>`` read the controller's effective config (a get on
-``controller/config``) and set it through the same confirming get ``impctl`` uses: a rejection or a
+Foxglove parameters ``controller/<field>`` read the controller's effective config (a get on the read-only
+``controller/effective_config``) and set it through the same confirming get ``impctl`` uses: a rejection or a
 saturation warning comes back to the viewer as a status message and in the returned values. Foxglove
 services ``<ns>/<robot>/trajectory/goal`` and ``.../trajectory/cancel`` submit a goal or a cancel the same way.
 """
@@ -204,8 +204,9 @@ class FoxgloveNode:
     # -- parameters ---------------------------------------------------------------------------------
 
     def effective_config(self) -> ControllerConfig | None:
-        """The controller's effective config, or None when no controller answered."""
-        for _, payload, ok in self.bus.get(self.keys.controller_config, timeout_s=self.timeout_s):
+        """The controller's effective config, or None when no controller answered (read on the read-only key: on a
+        secured router this view's user may get it, and a get on ``controller/config`` is an update)."""
+        for _, payload, ok in self.bus.get(self.keys.controller_effective_config, timeout_s=self.timeout_s):
             if ok:
                 try:
                     return decode(payload, ControllerConfig)
@@ -216,7 +217,7 @@ class FoxgloveNode:
     def get_parameters(self, names: list[str]) -> list[Parameter]:
         config = self.effective_config()
         if config is None:
-            self.server.publish_status(f"no controller answers on {self.keys.controller_config}", StatusLevel.Warning,
+            self.server.publish_status(f"no controller answers on {self.keys.controller_effective_config}", StatusLevel.Warning,
                                        id="parameters")
             return []
         values = config_parameters(config)

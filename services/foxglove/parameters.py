@@ -1,6 +1,6 @@
 """The controller's config as Foxglove parameters: one parameter per field, ``controller/<field>``.
 
-Reading maps the effective config (the controller's answer to a get on ``controller/config``) to
+Reading maps the effective config (the controller's answer to a get on ``controller/effective_config``) to
 parameter values; setting turns the changed parameters into one partial ``ControllerConfig`` update,
 decoded from JSON exactly as the controller decodes a put (types, lengths, finiteness, unknown fields),
 which the node then submits with the same confirming get that ``impctl`` uses. The controller validates

@@ -242,7 +242,8 @@ def cmd_config(args: argparse.Namespace) -> int:
     with _client(args) as client:
         config = client.effective_config()
         if config is None:
-            raise CliError(f"no controller answered on {client.keys.controller_config}: is it running? (impctl status)")
+            raise CliError(f"no controller answered on {client.keys.controller_effective_config}: is it running? "
+                           f"(impctl status)")
     data = build.given_fields(config)
     if args.json:
         _print_json(data)
