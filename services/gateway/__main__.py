@@ -19,6 +19,11 @@ def _layout(parser) -> None:
 
 
 def _build(bus, config, args):
+    from common.keys import REPLAY_NS
+
+    if config.ns == REPLAY_NS:  # replays publish there: a robot in that namespace would take replayed commands
+        raise ValueError(f"namespace {REPLAY_NS!r} is where replays go (impctl replay --remap lab={REPLAY_NS}): no robot "
+                         f"runs there; choose another --ns")
     if args.layout == "composed":
         from services.composed import robot_process
 

@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+from common.keys import REPLAY_NS
 from services.impctl.errors import CliError
 from services.impctl.launcher import ROOT, LaunchError, port_in_use
 
@@ -145,11 +146,20 @@ def _secure(args: argparse.Namespace, env: dict[str, str], deployment) -> None:
         secrets = ensure_secrets(secrets_dir(args), hosts=(args.bind,))
     except SecretsError as exc:
         raise CliError(str(exc)) from None
-    if FOXGLOVE_SERVICE in deployment.services:
-        # The secured router's access control has no role for the live view yet: it is left out, and said so.
-        without(deployment, [FOXGLOVE_SERVICE])
-        print("impctl up: the Foxglove live view is left out of a secured launch (the access control has no role "
-              "for it yet)", file=sys.stderr, flush=True)
+    view = deployment.services.get(FOXGLOVE_SERVICE)
+    if view is not None:
+        # Its WebSocket has no authentication of its own: whoever reaches it acts with the view's user (an operator's
+        # inputs), so a secured launch keeps it on this machine.
+        host = _option(view.command, "--host") or "127.0.0.1"
+        port = _option(view.command, "--port") or str(args.foxglove_port)
+        if not _is_loopback(host):
+            raise CliError(f"the Foxglove live view would listen on {host}: its WebSocket has no authentication, so a "
+                           f"secured launch binds it to loopback only (--host 127.0.0.1 in {deployment.path}), or leave "
+                           f"it out with --no-foxglove")
+        print(f"impctl up: the Foxglove live view runs as the user 'foxglove' (it may set the controller's config and "
+              f"send trajectory goals and cancels, nothing else) on ws://{host}:{port}, loopback only: its WebSocket has "
+              f"no authentication of its own, so anyone logged in on this machine can use it (from elsewhere: "
+              f"ssh -L {port}:127.0.0.1:{port})", file=sys.stderr, flush=True)
     # The composed robot process (the compose service "gateway") runs the controller too: it is the user "robot".
     users = {"gateway": "robot"} if getattr(args, "layout", "split") == "composed" else {}
     for name, spec in deployment.services.items():
@@ -161,6 +171,26 @@ def _secure(args: argparse.Namespace, env: dict[str, str], deployment) -> None:
     print(f"impctl up: secured (TLS at {env['IMP_ENDPOINT']}, a user per service, access control"
           f"{', mutual TLS' if args.mtls else ''}); as an operator: IMP_CREDENTIALS={secrets.credentials('operator')} "
           f"impctl --endpoint {env['IMP_ENDPOINT']} status", file=sys.stderr, flush=True)
+
+
+def _option(command: list[str], name: str) -> str | None:
+    """The value of ``name`` in an argv (``--host X`` or ``--host=X``; the last one counts), or None."""
+    value = None
+    for i, arg in enumerate(command):
+        if arg == name and i + 1 < len(command):
+            value = command[i + 1]
+        elif arg.startswith(name + "="):
+            value = arg[len(name) + 1:]
+    return value
+
+
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return host == "localhost"
 
 
 def _robot_config(args: argparse.Namespace):
@@ -207,6 +237,9 @@ def cmd_up(args: argparse.Namespace) -> int:
         deployment = without(deployment, left_out)
     except ComposeError as exc:
         raise CliError(" ".join(str(exc).split())) from None
+    if args.ns == REPLAY_NS and "gateway" in deployment.services:
+        raise CliError(f"--ns {REPLAY_NS}: that namespace is where replays go (impctl replay --remap lab={REPLAY_NS}), so "
+                       f"no robot runs there; choose another --ns")
     robot_config = _robot_config(args)
     state_dir = _state_dir(args)
     other = _running(state_dir)

@@ -26,10 +26,12 @@ import secrets as token
 from dataclasses import dataclass
 from pathlib import Path
 
-SERVICES = ("gateway", "controller", "trajectory", "ft_estimator", "recorder", "fri_mock", "scenario", "robot")
-"""One user per service process (``robot``: the composed robot process); the router's ACL gives each its own keys."""
-ROLES = ("operator", "viewer")
-"""People: ``operator`` sends inputs, ``viewer`` only subscribes and reads."""
+SERVICES = ("gateway", "controller", "trajectory", "ft_estimator", "recorder", "fri_mock", "scenario", "robot", "foxglove")
+"""One user per service process (``robot``: the composed robot process; ``foxglove``: the live view, which sets the
+controller's config and sends trajectory goals and cancels for whoever uses it); the router's ACL gives each its own keys."""
+ROLES = ("operator", "viewer", "replay")
+"""People: ``operator`` sends inputs, ``viewer`` only subscribes and reads, ``replay`` (``impctl replay``) publishes
+recordings into the replay namespace (``replay/...``) and nowhere else."""
 USERS = (*SERVICES, *ROLES)
 DEFAULT_HOSTS = ("127.0.0.1", "::1", "localhost")
 
