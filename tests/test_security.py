@@ -1,8 +1,11 @@
 """Who may command the arm: the secured router (TLS, user/password, access control) with real processes.
 
 A viewer's put on ``controller/config`` or ``robot/command`` is dropped by the router (the controller's values and
-the gateway's clock do not move); the operator's config and the controller's command get through. Wrong password,
-unknown user, no credentials and an untrusted certificate are each refused in one line, by a service and by impctl.
+the gateway's clock do not move); the operator's config and the controller's command get through. A viewer reads the
+effective config on the read-only key, whatever its get carries. The live view's user submits the view's inputs by
+the confirming get and nothing else. A replay reaches the replay namespace only, never a robot's process. Wrong
+password, unknown user, no credentials and an untrusted certificate are each refused in one line, by a service and
+by impctl.
 """
 
 from __future__ import annotations
@@ -128,8 +131,10 @@ def test_only_the_controller_may_command_the_arm(tmp_path, secrets_dir):
     buses = []
     try:
         stack.start("gateway", "--endpoint", stack.endpoint, env=_cred(secrets_dir, "gateway"))
-        viewer, operator, controller = (_bus(secrets_dir, u, stack.endpoint) for u in ("viewer", "operator", "controller"))
-        buses += [viewer, operator, controller]
+        others = ("viewer", "operator", "foxglove", "replay")
+        viewer, operator, foxglove, replay = (_bus(secrets_dir, u, stack.endpoint) for u in others)
+        controller = _bus(secrets_dir, "controller", stack.endpoint)
+        buses += [viewer, operator, foxglove, replay, controller]
         states = Collector(viewer, KEYS.state)
         _wait_alive(viewer, {"gateway"})
         deadline = time.monotonic() + 10
@@ -140,10 +145,10 @@ def test_only_the_controller_may_command_the_arm(tmp_path, secrets_dir):
         def command(seq: int) -> bytes:
             return json.dumps({"seq": seq, "source": "controller", "tau_nm": [0.0] * 7}).encode()
 
-        for bus in (viewer, operator):
+        for bus in (viewer, operator, foxglove, replay):
             bus.session.put(KEYS.command, command(0))
         time.sleep(1.0)
-        assert max(s["seq"] for s in states.items) == 0, "a command from a viewer or operator moved the arm"
+        assert max(s["seq"] for s in states.items) == 0, "a command from a viewer, operator, live view or replay moved the arm"
         controller.session.put(KEYS.command, command(0))
         deadline = time.monotonic() + 10
         while max(s["seq"] for s in states.items) < 1 and time.monotonic() < deadline:
@@ -157,14 +162,15 @@ def test_only_the_controller_may_command_the_arm(tmp_path, secrets_dir):
 
 
 @pytest.mark.slow
-def test_a_viewer_cannot_change_the_controller_and_an_operator_can(tmp_path, secrets_dir):
+def test_a_viewer_reads_but_cannot_change_the_controller_the_live_view_and_an_operator_can(tmp_path, secrets_dir):
     stack = _secure_stack(tmp_path, secrets_dir, {"gateway": {"lockstep_participants": []}})
     buses = []
     try:
         stack.start("gateway", "--endpoint", stack.endpoint, env=_cred(secrets_dir, "gateway"))
         stack.start("controller", "--endpoint", stack.endpoint, env=_cred(secrets_dir, "controller"))
         viewer, operator = _bus(secrets_dir, "viewer", stack.endpoint), _bus(secrets_dir, "operator", stack.endpoint)
-        buses += [viewer, operator]
+        foxglove = _bus(secrets_dir, "foxglove", stack.endpoint)
+        buses += [viewer, operator, foxglove]
         commands = Collector(viewer, KEYS.command)
         _wait_alive(viewer, {"gateway", "controller"})
         deadline = time.monotonic() + 20
@@ -177,18 +183,48 @@ def test_a_viewer_cannot_change_the_controller_and_an_operator_can(tmp_path, sec
             assert replies and replies[0][2], replies
             return json.loads(replies[0][1])["stiffness_translational_n_m"]
 
+        def read(bus, payload: bytes | None = None) -> dict:
+            """The effective config on the read-only key (one reply, from the controller)."""
+            replies = bus.get(KEYS.controller_effective_config, payload=payload, timeout_s=2.0)
+            assert len(replies) == 1 and replies[0][2], replies
+            return json.loads(replies[0][1])
+
         before = stiffness()
+        assert read(viewer) == json.loads(operator.get(KEYS.controller_config)[0][1])  # a viewer reads the config
         change = json.dumps({"stiffness_translational_n_m": [321.0, 322.0, 323.0]}).encode()
         viewer.session.put(KEYS.controller_config, change)
         assert viewer.get(KEYS.controller_config, payload=change, timeout_s=1.0) == []  # the confirming get, dropped
         assert viewer.get(KEYS.controller_config, timeout_s=1.0) == []  # input keys are the operator's to get
+        # A wildcard that would reach controller/config too is not included in what a viewer may get: dropped whole.
+        assert viewer.get(f"{KEYS.prefix}/controller/*", payload=change, timeout_s=1.0) == []
+        # On the read-only key a payload is ignored, the viewer's and the operator's alike; a put there goes nowhere.
+        assert read(viewer, change)["stiffness_translational_n_m"] == before
+        assert read(operator, change)["stiffness_translational_n_m"] == before
+        operator.session.put(KEYS.controller_effective_config, change)
         time.sleep(0.5)
-        assert stiffness() == before
+        assert stiffness() == before and read(viewer)["stiffness_translational_n_m"] == before
+        # The live view's user: the confirming get on controller/config is its (the Parameters panel), a put is not,
+        # nor are the inputs it never sends.
+        wrench_before = operator.get(KEYS.wrench)[0][1]
+        foxglove.session.put(KEYS.controller_config, change)
+        wrench = json.dumps({"wrench": [0.0, 0.0, 5.0, 0.0, 0.0, 0.0]}).encode()
+        assert foxglove.get(KEYS.wrench, payload=wrench, timeout_s=1.0) == []
+        time.sleep(0.5)
+        assert stiffness() == before and operator.get(KEYS.wrench)[0][1] == wrench_before
+        view_change = json.dumps({"stiffness_translational_n_m": [411.0, 412.0, 413.0]}).encode()
+        [(_, reply, ok)] = foxglove.get(KEYS.controller_config, payload=view_change, timeout_s=2.0)
+        assert ok and json.loads(reply)["accepted"] is True, reply
+        deadline = time.monotonic() + 5
+        while read(foxglove)["stiffness_translational_n_m"] != [411.0, 412.0, 413.0] and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert read(foxglove)["stiffness_translational_n_m"] == [411.0, 412.0, 413.0]
         operator.session.put(KEYS.controller_config, change)
         deadline = time.monotonic() + 5
         while stiffness() != [321.0, 322.0, 323.0] and time.monotonic() < deadline:
             time.sleep(0.1)
         assert stiffness() == [321.0, 322.0, 323.0]
+        [(_, reply, ok)] = operator.get(KEYS.wrench, payload=wrench, timeout_s=2.0)  # that key answers who may send
+        assert ok and json.loads(reply)["accepted"] is True, reply
         # Reading what only answers is everyone's.
         assert json.loads(viewer.get(f"{KEYS.prefix}/gateway/config")[0][1])["mode"] == "lockstep"
         assert all(stack.alive(s) for s in ("router", "gateway", "controller"))

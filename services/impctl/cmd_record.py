@@ -353,11 +353,42 @@ def cmd_replay(args: argparse.Namespace) -> int:
             replayer = Replayer(recording, None, options)  # a bad selection fails before connecting
         except RecordingError as exc:
             raise CliError(str(exc)) from None
+        _check_secured_replay(replayer, recording.prefix or f"{args.ns or 'lab'}/{args.robot or 'iiwa'}", options)
         if args.bus_mode == "client":
             with Client(args.endpoint, args.ns or "lab", args.robot or "iiwa", args.timeout) as client:
                 return _replay(args, recording, replayer, client)
         with _PeerClient(args) as client:
             return _replay(args, recording, replayer, client)
+
+
+def _check_secured_replay(replayer, recorded_prefix: str, options) -> None:
+    """With credentials (a secured router), publish only as the user ``replay`` and only into the replay namespace.
+
+    Said here in one line before connecting, because the router drops the rest without a word. Another user is
+    refused too: an operator may put inputs on a live robot's keys, so a replay with those rights could drive it."""
+    from common.bus import BusError
+    from common.bus.credentials import from_environment
+    from common.keys import REPLAY_NS
+    from services.playback.replay import REPLAY_USER, outside_namespace
+
+    try:
+        credentials = from_environment()
+    except BusError as exc:
+        raise CliError(str(exc)) from None
+    if credentials.user is None:
+        return  # an open router: the live-stack check below guards its keys
+    if credentials.user != REPLAY_USER:
+        raise CliError(f"impctl replay publishes as the user {REPLAY_USER!r} on a secured router, not as "
+                       f"{credentials.user!r} (whose rights could let a replay drive a live robot): set IMP_CREDENTIALS "
+                       f"to the replay user's file (.impctl/secrets/credentials/{REPLAY_USER}.toml)")
+    keys = [*replayer.key_map.values(), _control_key(recorded_prefix, options)]
+    outside = outside_namespace(keys, REPLAY_NS)
+    if outside:
+        chunks = recorded_prefix.split("/")
+        hint = f"--remap {chunks[0]}={REPLAY_NS}" if len(chunks) == 2 else f"--prefix {REPLAY_NS}"
+        raise CliError(f"the user {REPLAY_USER!r} may publish only under {REPLAY_NS}/ (the router drops the rest), but "
+                       f"{len(outside)} key(s) are elsewhere ({outside[0]}{', ...' if len(outside) > 1 else ''}): add "
+                       f"{hint}")
 
 
 class _PeerClient:

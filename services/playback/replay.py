@@ -26,6 +26,8 @@ from common.bus import Bus, key_matches
 from services.playback.source import Recording, RecordingError
 
 _FORBIDDEN = set("*$?#")
+REPLAY_USER = "replay"
+"""The user a replay publishes as on the secured router: it may put into the replay namespace only."""
 
 
 @dataclass
@@ -82,6 +84,11 @@ def parse_remap(text: str) -> tuple[str, str]:
     if not sep:
         raise RecordingError(f"--remap {text!r}: expected FROM=TO (key prefixes, e.g. lab/iiwa=lab/iiwa_replay)")
     return check_key(source.strip("/"), "remap source"), check_key(target.strip("/"), "remap target")
+
+
+def outside_namespace(keys, ns: str) -> list[str]:
+    """The keys (sorted) whose first chunk is not ``ns``: where a replay may not publish when it is kept to ``ns``."""
+    return sorted(k for k in set(keys) if k.split("/", 1)[0] != ns)
 
 
 def output_key(key: str, remap: list[tuple[str, str]], prefix: str) -> str:
