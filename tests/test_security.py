@@ -284,6 +284,99 @@ def test_bad_credentials_are_refused_in_one_line_by_a_service_and_by_impctl(tmp_
 
 
 
+# -- impctl replay under --secure: the replay namespace only ---------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """A short composed session (gateway and controller, lockstep), recorded in one process."""
+    import msgspec
+
+    from common.config import StackConfig
+    from services.composed import record_composed_session
+
+    config = msgspec.convert({"gateway": {"lockstep_participants": []}}, StackConfig)
+    (path,) = record_composed_session(config, 40, tmp_path_factory.mktemp("rec"), session_id="sec")
+    return path
+
+
+def _impctl_replay(secrets, user: str, endpoint: str, recording, *args: str, wait: bool = True):
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "IMP_CREDENTIALS": str(secrets.credentials(user))}
+    argv = [sys.executable, "-m", "services.impctl", "--endpoint", endpoint, "--json", "replay", str(recording), *args]
+    if wait:
+        return subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    return subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_impctl_replay_refuses_in_one_line_what_a_secured_router_would_drop(secrets_dir, recording):
+    endpoint = f"tls/127.0.0.1:{free_port()}"  # nothing listens: both are refused before connecting
+    onto_the_robot = _impctl_replay(secrets_dir, "replay", endpoint, recording, "--force")
+    lines = onto_the_robot.stderr.strip().splitlines()
+    assert onto_the_robot.returncode == 1 and len(lines) == 1, onto_the_robot.stderr
+    assert "may publish only under replay/" in lines[0] and "lab/iiwa/" in lines[0] and "--remap lab=replay" in lines[0]
+    as_operator = _impctl_replay(secrets_dir, "operator", endpoint, recording, "--remap", "lab=replay")
+    lines = as_operator.stderr.strip().splitlines()
+    assert as_operator.returncode == 1 and len(lines) == 1, as_operator.stderr
+    assert "publishes as the user 'replay'" in lines[0] and "not as 'operator'" in lines[0]
+
+
+@pytest.mark.slow
+def test_a_secured_replay_reaches_the_replay_namespace_and_the_router_refuses_the_robots_keys(tmp_path, secrets_dir,
+                                                                                              recording):
+    from services.playback.replay import Replayer, ReplayOptions
+    from services.playback.source import open_recording
+
+    stack = _secure_stack(tmp_path, secrets_dir)
+    buses = []
+    proc = None
+    try:
+        viewer, robot, operator = (_bus(secrets_dir, u, stack.endpoint) for u in ("viewer", "robot", "operator"))
+        buses += [viewer, robot, operator]
+        seen: dict[str, list[str]] = {"viewer": [], "robot": []}
+        viewer.subscribe("**", lambda k, p: seen["viewer"].append(k))
+        robot.subscribe("**", lambda k, p: seen["robot"].append(k))  # as the composed robot process would
+        # Into the replay namespace, paused until the operator resumes it on its control key (there too).
+        proc = _impctl_replay(secrets_dir, "replay", stack.endpoint, recording, "--remap", "lab=replay", "--rate", "0",
+                              "--paused", wait=False)
+        control = "replay/iiwa/replay/control"
+        deadline, replies = time.monotonic() + 60, []
+        while not replies and time.monotonic() < deadline and proc.poll() is None:
+            replies = operator.get(control, payload=b'{"action": "status"}', timeout_s=1.0)
+        assert replies and replies[0][2] and json.loads(replies[0][1])["paused"] is True, (replies, proc.poll())
+        assert viewer.get(control, payload=b'{"action": "stop"}', timeout_s=1.0) == []  # not a viewer's to control
+        [(_, reply, ok)] = operator.get(control, payload=b'{"action": "resume"}', timeout_s=2.0)
+        assert ok, reply
+        out, err = proc.communicate(timeout=60)
+        assert proc.returncode == 0, err
+        result = json.loads(out)
+        time.sleep(0.5)
+        with open_recording(recording) as rec:
+            recorded = sum(1 for c, _ in rec.messages() if not c.derived)
+        assert result["sent"] == recorded > 0 and not result["stopped"]
+        assert len(seen["viewer"]) == recorded and all(k.startswith("replay/iiwa/") for k in seen["viewer"])
+        assert seen["robot"] == []  # nothing replayed reaches a robot's process, even under replay/
+        # The same replay onto the recorded keys, by the library (impctl refuses it before connecting): the router
+        # drops every sample, so a live robot's inputs are out of a replay's reach.
+        seen["viewer"].clear()
+        replay = _bus(secrets_dir, "replay", stack.endpoint)
+        buses.append(replay)
+        with open_recording(recording) as rec:
+            replayer = Replayer(rec, replay, ReplayOptions(rate=0))
+            assert all(k.startswith("lab/iiwa/") for k in replayer.key_map.values())
+            refused = replayer.run()
+            time.sleep(0.5)
+            replayer.close()
+        assert refused.sent == recorded and seen["viewer"] == [] and seen["robot"] == []
+        assert stack.alive("router")
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=10)
+        for bus in buses:
+            bus.close()
+        stack.stop()
+
+
 # -- impctl up --secure, and the README's session with credentials -----------------------------------
 
 
