@@ -389,20 +389,47 @@ def _readme_secure_session(state_dir, port: int) -> list[str]:
             for line in block.splitlines() if line.strip() and not line.startswith("#")]
 
 
+def _listening(port: int) -> set[str]:
+    """The local addresses of this machine's TCP listeners on ``port`` (as /proc/net/tcp* spell them: 0100007F is
+    127.0.0.1, 00000000 any address)."""
+    found = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            with open(table) as f:
+                rows = f.read().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            local, state = row.split()[1], row.split()[3]
+            address, hex_port = local.rsplit(":", 1)
+            if state == "0A" and int(hex_port, 16) == port:
+                found.add(address)
+    return found
+
+
 @pytest.mark.slow
-def test_up_secure_runs_the_stack_and_the_readme_session_with_credentials(tmp_path):
+def test_up_secure_runs_the_stack_the_live_view_and_the_readme_session_with_credentials(tmp_path):
+    import asyncio
+
+    from tests.test_foxglove_live import STIFFNESS, _connect, _parameter
     from tests.test_up import COMPOSED, STACK, _end_up, _env, _start_up
 
-    port = free_port()
+    port, view_port = free_port(), free_port()
     endpoint = f"tls/127.0.0.1:{port}"
     state_dir = tmp_path / "state"
-    up, lines = _start_up(tmp_path, "--port", str(port), "--secure", "--recordings", str(tmp_path / "rec"))
+    up, lines = _start_up(tmp_path, "--port", str(port), "--secure", "--recordings", str(tmp_path / "rec"),
+                          foxglove_port=view_port)
     pids: list[int] = []
     bus = None
     try:
         ready = lines.wait_for("ready", timeout=150)
-        assert list(ready["pids"]) == list(COMPOSED)
+        assert set(ready["pids"]) == {*COMPOSED, "foxglove"}
         pids = list(ready["pids"].values())
+        # The live view runs as its own user, its WebSocket on loopback only.
+        with open(f"/proc/{ready['pids']['foxglove']}/environ", "rb") as f:
+            view_env = dict(v.split(b"=", 1) for v in f.read().split(b"\0") if b"=" in v)
+        assert view_env[b"IMP_CREDENTIALS"].endswith(b"/credentials/foxglove.toml")
+        assert _listening(view_port) == {"0100007F"}
         secrets = state_dir / "secrets"
         assert oct(secrets.stat().st_mode & 0o777) == "0o700"
         session = _readme_secure_session(state_dir, port)
@@ -427,13 +454,39 @@ def test_up_secure_runs_the_stack_and_the_readme_session_with_credentials(tmp_pa
             del os.environ["IMP_CREDENTIALS"]
         config = json.loads(bus.get(KEYS.controller_config)[0][1])
         assert config["stiffness_translational_n_m"] == [800.0] * 3  # the operator's put, not the viewer's
+        effective = json.loads(next(v for k, v in outputs.items() if "effective_config" in k).strip().splitlines()[-1])
+        assert effective["stiffness_translational_n_m"] == [800.0] * 3  # the viewer read it
+        # impctl reads the config on the read-only key: a viewer's status and config show it.
+        as_viewer = {**_env(), "IMP_CREDENTIALS": str(secrets / "credentials" / "viewer.toml")}
         status = subprocess.run([sys.executable, "-m", "services.impctl", "--endpoint", endpoint, "--json", "status"],
-                                cwd=ROOT, capture_output=True, text=True, timeout=60,
-                                env={**_env(), "IMP_CREDENTIALS": str(secrets / "credentials" / "operator.toml")})
+                                cwd=ROOT, capture_output=True, text=True, timeout=60, env=as_viewer)
         assert status.returncode == 0, status.stderr
-        assert all(s["alive"] for name, s in json.loads(status.stdout)["services"].items() if name in STACK)
+        status = json.loads(status.stdout)
+        assert all(s["alive"] for name, s in status["services"].items() if name in STACK)
+        assert status["config"]["stiffness_translational_n_m"] == [800.0] * 3
+        shown = subprocess.run([sys.executable, "-m", "services.impctl", "--endpoint", endpoint, "--json", "config"],
+                               cwd=ROOT, capture_output=True, text=True, timeout=60, env=as_viewer)
+        assert shown.returncode == 0 and json.loads(shown.stdout)["stiffness_translational_n_m"] == [800.0] * 3, shown
+
+        async def through_the_view() -> None:  # the Parameters panel: reads on the read-only key, sets by its get
+            ws, viewer = await _connect(f"ws://127.0.0.1:{view_port}")
+            async with ws:
+                await viewer.op(op="getParameters", parameterNames=[STIFFNESS], id="read")
+                reply = await viewer.pump(lambda op: op.get("id") == "read", 10)
+                assert reply is not None and _parameter(reply, STIFFNESS) == [800.0] * 3, viewer.ops[-3:]
+                await viewer.op(op="setParameters", id="set",
+                                parameters=[{"name": STIFFNESS, "value": [600.0, 610.0, 620.0], "type": "float64_array"}])
+                reply = await viewer.pump(lambda op: op.get("id") == "set", 10)
+                assert reply is not None and _parameter(reply, STIFFNESS) == [600.0, 610.0, 620.0], viewer.ops[-3:]
+
+        asyncio.run(through_the_view())
+        config = json.loads(bus.get(KEYS.controller_config)[0][1])
+        assert config["stiffness_translational_n_m"] == [600.0, 610.0, 620.0]  # the controller's, set through the view
         up.send_signal(signal.SIGINT)
         assert up.wait(timeout=60) == 0, up.stderr.read()[-2000:]
+        said = up.stderr.read()
+        assert "runs as the user 'foxglove'" in said and "no authentication of its own" in said, said[-2000:]
+        assert "left out" not in said
     finally:
         _end_up(up, lines, bus, pids)
 

@@ -83,10 +83,12 @@ def _impctl(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
                           env=_env(), timeout=timeout)
 
 
-def _start_up(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, JsonLines]:
-    """``impctl up`` in the foreground with JSON lines on stdout, its state in ``tmp_path``."""
+def _start_up(tmp_path: Path, *args: str, foxglove_port: int | None = None) -> tuple[subprocess.Popen, JsonLines]:
+    """``impctl up`` in the foreground with JSON lines on stdout, its state in ``tmp_path``; the live view only with
+    ``foxglove_port``."""
+    view = ["--foxglove-port", str(foxglove_port)] if foxglove_port else ["--no-foxglove"]
     up = subprocess.Popen([sys.executable, "-m", "services.impctl", "up", *args, "--state-dir", str(tmp_path / "state"),
-                           "--json", "--no-echo", "--no-foxglove"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           "--json", "--no-echo", *view], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                           cwd=ROOT, env=_env())
     return up, JsonLines(up)
 
