@@ -73,8 +73,10 @@ def session_config(args: argparse.Namespace) -> StackConfig:
 
 
 def run_service(service: str, build: Callable[[Any, StackConfig, argparse.Namespace], Any], argv: list[str] | None = None,
-                extra: Callable[[argparse.ArgumentParser], None] | None = None) -> int:
-    """Open the bus, build the node, run until SIGINT/SIGTERM, then stop the node and close the bus."""
+                extra: Callable[[argparse.ArgumentParser], None] | None = None,
+                check: Callable[[StackConfig], None] | None = None) -> int:
+    """Open the bus, build the node, run until SIGINT/SIGTERM, then stop the node and close the bus. ``check`` may
+    refuse the session config (``ValueError``) before anything is opened."""
     from common.bus import BusError, ZenohBus
 
     args = parse_args(service, argv, extra)
@@ -85,6 +87,8 @@ def run_service(service: str, build: Callable[[Any, StackConfig, argparse.Namesp
     bus = None
     try:
         config = session_config(args)
+        if check is not None:
+            check(config)
         bus = ZenohBus(config.bus)
         node = build(bus, config, args)
         if hasattr(node, "start"):

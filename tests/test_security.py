@@ -320,6 +320,32 @@ def test_impctl_replay_refuses_in_one_line_what_a_secured_router_would_drop(secr
     assert "publishes as the user 'replay'" in lines[0] and "not as 'operator'" in lines[0]
 
 
+def test_a_secured_launch_refuses_a_live_view_beyond_loopback(tmp_path):
+    compose = tmp_path / "compose.yaml"
+    text = (ROOT / "deploy" / "compose.yaml").read_text()
+    assert '"--host", "${IMP_FOXGLOVE_HOST:-0.0.0.0}"' in text
+    compose.write_text(text.replace('"--host", "${IMP_FOXGLOVE_HOST:-0.0.0.0}"', '"--host", "0.0.0.0"'))
+    up = subprocess.run([sys.executable, "-m", "services.impctl", "up", "-f", str(compose), "--secure", "--port",
+                         str(free_port()), "--foxglove-port", str(free_port()), "--state-dir", str(tmp_path / "state")],
+                        cwd=ROOT, capture_output=True, text=True, timeout=60)
+    lines = up.stderr.strip().splitlines()
+    assert up.returncode == 1 and len(lines) == 1, up.stderr
+    assert "would listen on 0.0.0.0" in lines[0] and "no authentication" in lines[0] and "--no-foxglove" in lines[0]
+    assert not (tmp_path / "state" / "up.json").exists()
+
+
+def test_no_robot_starts_in_the_replay_namespace(tmp_path):
+    gateway = subprocess.run([sys.executable, "-m", "services.gateway", "--ns", "replay", "--endpoint",
+                              f"tcp/127.0.0.1:{free_port()}"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    lines = gateway.stderr.strip().splitlines()
+    assert gateway.returncode == 2 and len(lines) == 1 and "'replay' is where replays go" in lines[0], gateway.stderr
+    up = subprocess.run([sys.executable, "-m", "services.impctl", "up", "--ns", "replay", "--port", str(free_port()),
+                         "--state-dir", str(tmp_path / "state")], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    lines = up.stderr.strip().splitlines()
+    assert up.returncode == 1 and len(lines) == 1 and "--ns replay" in lines[0] and "replays go" in lines[0], up.stderr
+    assert not (tmp_path / "state" / "up.json").exists()  # nothing was started
+
+
 @pytest.mark.slow
 def test_a_secured_replay_reaches_the_replay_namespace_and_the_router_refuses_the_robots_keys(tmp_path, secrets_dir,
                                                                                               recording):

@@ -18,12 +18,15 @@ def _layout(parser) -> None:
                         help="composed: also run the controller, trajectory generator and FT estimator in this process")
 
 
-def _build(bus, config, args):
+def _check(config) -> None:
     from common.keys import REPLAY_NS
 
     if config.ns == REPLAY_NS:  # replays publish there: a robot in that namespace would take replayed commands
         raise ValueError(f"namespace {REPLAY_NS!r} is where replays go (impctl replay --remap lab={REPLAY_NS}): no robot "
                          f"runs there; choose another --ns")
+
+
+def _build(bus, config, args):
     if args.layout == "composed":
         from services.composed import robot_process
 
@@ -38,4 +41,4 @@ def _build(bus, config, args):
 
 
 if __name__ == "__main__":
-    sys.exit(run_service("gateway", _build, extra=_layout))
+    sys.exit(run_service("gateway", _build, extra=_layout, check=_check))
