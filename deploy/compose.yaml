@@ -170,7 +170,8 @@ services:
 
   # The live view: every key, the arm's frames and geometry, the controller's config as parameters, on a
   # Foxglove WebSocket (open ws://127.0.0.1:8765 in Foxglove; the layout is deploy/foxglove-layout.json).
-  # In a container it binds every interface and is published on the host's loopback only.
+  # In a container it binds every interface and is published on the host's loopback only. Its WebSocket has no
+  # authentication: secured, it runs as the user foxglove (IMP_CREDENTIALS), and impctl up --secure keeps it on loopback.
   #   IMP_FOXGLOVE_HOST, IMP_FOXGLOVE_PORT   where it listens (default 0.0.0.0:8765; impctl up: 127.0.0.1)
   foxglove:
     <<: *service

@@ -75,7 +75,8 @@ def register(command) -> None:
                 "Publish a recording onto zenoh. Keys: --keys/--exclude select (zenoh key expressions on the full or "
                 "relative key), --remap FROM=TO renames key prefixes, --prefix P puts P/ in front of every key so a "
                 "replay can run beside a live robot. While it plays: space pauses and resumes, q stops (in a terminal); "
-                "or a get on <prefix>/replay/control with {\"action\": \"pause\"|\"resume\"|\"stop\"|\"status\"}.")
+                "or a get on <prefix>/replay/control with {\"action\": \"pause\"|\"resume\"|\"stop\"|\"status\"}. On a "
+                "secured router it publishes as the user replay, into the replay namespace only (--remap lab=replay).")
     p.add_argument("file", metavar="FILE")
     p.add_argument("--rate", type=_positive_or_zero, default=1.0, help="speed factor (default 1; 0 = as fast as possible)")
     p.add_argument("--loop", nargs="?", type=int, const=0, default=1, metavar="N", help="play N times (no N: until stopped)")
