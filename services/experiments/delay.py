@@ -126,4 +126,7 @@ def plot(datas: list[SessionData], ms: list[dict[str, Any]], outdir: Path) -> li
 
 
 DELAY = Experiment("delay", "Command delay against the largest stable stiffness", "future work 7.1 (computation time)",
-                   " ".join(__doc__.split()), sessions, analyse, summarise, plot)
+                   " ".join(__doc__.split()), sessions, analyse, summarise, plot,
+                   needs_lockstep="it finds the stable stiffness for exact delays of k steps added by the lockstep sim "
+                                  "gateway; a running clock adds late and missed cycles of its own, so a stability "
+                                  "boundary would be put on the wrong delay (run it with --mode lockstep --robot sim)")

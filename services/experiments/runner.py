@@ -1,5 +1,10 @@
 """Running an experiment: record its sessions, compute the report from the files, repeat for ``--runs``.
 
+``--mode lockstep --robot sim`` (the default) records in one process, deterministically; ``--mode realtime`` and
+``--robot fri-mock`` run the real processes (``session.py``). Repeated lockstep runs must give identical commands
+(a digest says so); repeated runs on a clock give the spread of every metric. An experiment that means nothing on
+the clock or robot asked for is refused with the reason (``launch.refusal``).
+
 Layout: ``<root>/<name>/<UTC start>/`` holds the recordings (``run<k>/`` subfolders with ``runs > 1``),
 ``report.md``, ``metrics.json`` and the PNGs; ``<root>/report.md`` indexes the newest run of every experiment.
 """
@@ -56,45 +61,104 @@ def progress_bar(stream=sys.stderr, width: int = 30) -> Progress:
     return show
 
 
+def run_kind(data: SessionData) -> tuple[str, str]:
+    """(mode, robot) of a recording, from its config: the FRI backend with ``sim/truth`` is fri-mock (the real
+    robot has no ground truth)."""
+    gateway = data.config.gateway
+    robot = "sim" if gateway.backend == "sim" else ("fri-mock" if len(data.truth["seq"]) else "fri")
+    return gateway.mode, robot
+
+
+def clock_summary(data: SessionData) -> dict[str, Any]:
+    """How the clock went in the session: states recorded against the steps it spans, held and late steps."""
+    seq, state = data.state["seq"], data.state
+    steps = int((data.end_seq if data.end_seq is not None else seq[-1]) - seq[0] + 1) if len(seq) else 0
+    delta = (lambda k: int(state[k][-1] - state[k][0])) if len(seq) else (lambda k: 0)
+    return {"steps": steps, "states": len(seq), "held_steps": int(state["holding"].sum()) if len(seq) else 0,
+            "cycles_late": delta("cycles_late"), "cycles_missed": delta("cycles_missed")}
+
+
 def analyse_files(experiment: Experiment, datas: list[SessionData]) -> tuple[list[dict[str, Any]], Summary]:
-    per_session = [{"session_id": d.session_id, "label": d.label, "digest": command_digest(d), **experiment.analyse(d)}
-                   for d in datas]
+    per_session = [{"session_id": d.session_id, "label": d.label, "digest": command_digest(d),
+                    "clock": clock_summary(d), **experiment.analyse(d)} for d in datas]
     return per_session, experiment.summarise(datas, per_session)
+
+
+def _clock_lines(per_session: list[dict[str, Any]], mode: str, robot: str) -> list[str]:
+    lines = ["## Run", "", f"Mode **{mode}**, robot **{robot}**.", ""]
+    if mode == "lockstep":
+        return lines
+    lines += ["On a running clock a state can be lost on the way to the recorder, and the robot held when commands "
+              "came too late; per session:", "", "| session | steps | states recorded | held steps | late cycles | "
+              "missed cycles |", "|---|---|---|---|---|---|"]
+    for m in per_session:
+        c = m["clock"]
+        lines.append(f"| {m['label']} | {c['steps']} | {c['states']} | {c['held_steps']} | {c['cycles_late']} | "
+                     f"{c['cycles_missed']} |")
+    return [*lines, ""]
 
 
 def report_files(experiment: Experiment, files: list[Path], outdir: Path,
                  extra: dict[str, Any] | None = None, extra_lines: list[str] | None = None) -> Outcome:
-    """Compute the report from recordings alone and write it (with plots and metrics) into ``outdir``."""
+    """Compute the report from recordings alone and write it (with plots and metrics) into ``outdir``; the mode
+    and robot come from the recordings too."""
     datas = [load_session(f) for f in files]
     per_session, summary = analyse_files(experiment, datas)
+    kinds = sorted({run_kind(d) for d in datas})
+    mode, robot = (", ".join(sorted({k[i] for k in kinds})) for i in (0, 1))
     outdir.mkdir(parents=True, exist_ok=True)
     plots = experiment.plot(datas, per_session, outdir)
-    document = metrics_document(experiment, files, per_session, summary, extra)
-    report = write_report(experiment, outdir, files, summary, plots, document, extra_lines)
+    document = metrics_document(experiment, files, per_session, summary, {"mode": mode, "robot": robot, **(extra or {})})
+    lines = [*_clock_lines(per_session, mode, robot), *(extra_lines or [])]
+    report = write_report(experiment, outdir, files, summary, plots, document, lines)
     return Outcome(outdir, files, document, report)
 
 
+def _numbers(value: Any, prefix: str = "") -> dict[str, float]:
+    """The numeric leaves of ``value`` (nested dicts), by dotted path; flags, text and lists are not metrics."""
+    if isinstance(value, dict):
+        out: dict[str, float] = {}
+        for k, v in value.items():
+            out.update(_numbers(v, f"{prefix}.{k}" if prefix else str(k)))
+        return out
+    if isinstance(value, int | float) and not isinstance(value, bool):
+        return {prefix: float(value)}
+    return {}
+
+
+SESSION_IDS = ("session_id", "label", "digest", "file")
+
+
 def _spread(documents: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
-    """Mean and standard deviation of every numeric summary metric over runs."""
+    """Mean and standard deviation over runs of every numeric metric: the summary's, then each session's (by its
+    label), where every run has it."""
+    tables = []
+    for d in documents:
+        table = _numbers(d["metrics"])
+        for session in d["sessions"]:
+            table.update(_numbers({k: v for k, v in session.items() if k not in SESSION_IDS}, session["label"]))
+        tables.append(table)
     out: dict[str, dict[str, float]] = {}
-    for name in documents[0]["metrics"]:
-        values = [d["metrics"].get(name) for d in documents]
-        if all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
+    for name in tables[0]:
+        values = [t.get(name) for t in tables]
+        if all(v is not None for v in values):
             out[name] = {"mean": float(np.mean(values)), "std": float(np.std(values))}
     return out
 
 
 def run_experiment(experiment: Experiment, root: Path, options: Options | None = None, *, runs: int = 1,
-                   mode: str = "lockstep", robot: str = "sim", progress: Progress | None = None) -> Outcome:
-    """Record every session of ``experiment`` ``runs`` times under ``root/<name>/<UTC start>/`` and report."""
+                   mode: str | None = None, robot: str = "sim", progress: Progress | None = None) -> Outcome:
+    """Record every session of ``experiment`` ``runs`` times under ``root/<name>/<UTC start>/`` and report.
+    ``mode``: None is lockstep in simulation, realtime through fri-mock (FRI has no other clock)."""
+    from services.experiments.launch import refusal, resolve_mode
     from services.experiments.session import record
 
     if runs < 1:
         raise ExperimentError(f"--runs {runs}: must be at least 1")
-    if mode != "lockstep" or robot != "sim":
-        raise ExperimentError(f"--mode {mode} --robot {robot}: only the composed lockstep simulation is available "
-                              "here (--mode lockstep --robot sim); the recorded script runs on processes with "
-                              "`python -m services.scenario --script FILE`")
+    mode = resolve_mode(mode, robot)
+    why = refusal(experiment, mode, robot)
+    if why:
+        raise ExperimentError(why)
     options = options or Options()
     sessions = experiment.sessions(options)
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
@@ -113,7 +177,7 @@ def run_experiment(experiment: Experiment, root: Path, options: Options | None =
         for session in sessions:
             if progress:
                 progress(done, total, f"{experiment.name} {session.label}" + (f" run {k}" if runs > 1 else ""))
-            files.append(record(session, directory, f"{experiment.name}--{session.label}"))
+            files.append(record(session, directory, f"{experiment.name}--{session.label}", mode=mode, robot=robot))
             done += 1
         run_files.append(files)
     if progress:
@@ -124,11 +188,15 @@ def run_experiment(experiment: Experiment, root: Path, options: Options | None =
         documents = [report_files(experiment, files, outdir / f"run{k}").document for k, files in enumerate(run_files, 1)]
         digests = [[s["digest"] for s in d["sessions"]] for d in documents]
         identical = all(d == digests[0] for d in digests)
-        extra = {"runs": runs, "mode": mode, "commands_identical": identical, "digests": digests,
-                 "spread": _spread(documents)}
-        lines = ["## Repeatability", "",
-                 f"{runs} runs, {mode}. Commands of every session identical across runs: **{'yes' if identical else 'no'}** "
-                 "(SHA-256 over every `robot/command` payload in order):", ""]
+        extra = {"runs": runs, "commands_identical": identical, "digests": digests, "spread": _spread(documents)}
+        lines = ["## Repeatability", ""]
+        if mode == "lockstep":
+            lines += [f"{runs} runs, lockstep. Commands of every session identical across runs: "
+                      f"**{'yes' if identical else 'no'}** (SHA-256 over every `robot/command` payload in order):", ""]
+        else:
+            lines += [f"{runs} runs, {mode} through {robot}. On a running clock the commands differ from run to run "
+                      f"(identical: {'yes' if identical else 'no'}); what counts is the spread of each metric below. "
+                      "SHA-256 over every `robot/command` payload in order:", ""]
         lines += [f"- run {k}: " + ", ".join(d[:12] for d in row) for k, row in enumerate(digests, 1)]
         lines += ["", "| metric | mean | standard deviation |", "|---|---|---|"]
         lines += [f"| {n} | {s['mean']:.6g} | {s['std']:.3g} |" for n, s in extra["spread"].items()]

@@ -1,7 +1,9 @@
 """Recording one session of an experiment through the real services.
 
-The default is the composed in-process lockstep session: gateway, controller, trajectory generator, FT estimator,
-scenario and recorder on the in-process bus, writing the same MCAP files the recorder process writes.
+Lockstep in simulation is the composed in-process session: gateway, controller, trajectory generator, FT
+estimator, scenario and recorder on the in-process bus, writing the same MCAP files the recorder process writes
+(deterministic, and faster than real time). Realtime, and the robot through FRI (fri-mock), run the real
+processes: ``impctl up`` and the scenario service (``processes.py``).
 """
 
 from __future__ import annotations
@@ -11,8 +13,12 @@ from pathlib import Path
 from services.experiments.spec import ExperimentError, Session
 
 
-def record(session: Session, directory: Path, session_id: str) -> Path:
-    """Run ``session`` lockstep in one process and return its recording."""
+def record(session: Session, directory: Path, session_id: str, *, mode: str = "lockstep", robot: str = "sim") -> Path:
+    """Run ``session`` on ``mode`` through ``robot`` and return its recording."""
+    if mode != "lockstep" or robot != "sim":
+        from services.experiments.processes import record_processes
+
+        return record_processes(session, directory, session_id, mode=mode, robot=robot)
     from services.composed import record_composed_session  # the one place that names the composition
 
     try:

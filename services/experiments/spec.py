@@ -74,3 +74,7 @@ class Experiment:
     analyse: Callable[[SessionData], dict[str, Any]]
     summarise: Callable[[list[SessionData], list[dict[str, Any]]], Summary]
     plot: Callable[[list[SessionData], list[dict[str, Any]], Path], list[Path]]
+    needs_lockstep: str = ""
+    """Why the experiment means nothing on a running clock (realtime, or the robot through FRI); empty: it can run there."""
+    needs_sim: str = ""
+    """Why it cannot run through fri-mock (and so on the robot); empty: it can."""

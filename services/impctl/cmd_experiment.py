@@ -31,9 +31,12 @@ def register(command) -> None:
     run = sub.add_parser("run", help="record an experiment's sessions and write its report")
     run.add_argument("name", help="an experiment name (see `list`) or `all`")
     run.add_argument("--runs", type=int, default=1, help="repeat N times; reports the command digest and the spread")
-    run.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep")
+    run.add_argument("--mode", choices=["lockstep", "realtime"], default=None,
+                     help="lockstep (the default in simulation: in one process, repeatable) or realtime (the real "
+                          "processes on the 1 kHz clock; the only clock through fri-mock)")
     run.add_argument("--robot", dest="robot_kind", choices=["sim", "fri-mock"], default="sim",
-                     help="the simulated robot behind the sim gateway, or fri-mock behind the FRI gateway")
+                     help="the simulated robot behind the sim gateway, or fri-mock behind the FRI gateway (the "
+                          "scenario as it runs on the real arm)")
     run.add_argument("--short", action="store_true", help="the reduced version CI runs (fewer gains, shorter holds)")
     run.add_argument("--seed", type=int, default=0, help="seed of randomised scenarios (peg start offsets)")
     run.add_argument("--root", type=Path, default=DEFAULT_ROOT, help="output root (default: %(default)s)")
@@ -75,7 +78,7 @@ def _print_outcome(args: argparse.Namespace, documents: list[dict]) -> None:
         print(json.dumps(documents[0] if len(documents) == 1 else documents))
         return
     for doc in documents:
-        print(f"{doc['experiment']}: {'pass' if doc['passed'] else 'FAIL'}  ({doc['title']})")
+        print(f"{doc['experiment']}: {'pass' if doc['passed'] else 'FAIL'}  ({doc['title']}; {doc['mode']}, {doc['robot']})")
         for c in doc["checks"]:
             verdict = "n/a " if c["passed"] is None else ("pass" if c["passed"] else "FAIL")
             print(f"  {verdict}  {c['metric']}: {c['ours']}  [thesis: {c['thesis']}; acceptance: {c['criterion']}]")
@@ -83,10 +86,16 @@ def _print_outcome(args: argparse.Namespace, documents: list[dict]) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from services.experiments import EXPERIMENTS, Options, get
+    from services.experiments.launch import refusal, resolve_mode
     from services.experiments.runner import progress_bar, run_experiment
 
     names = list(EXPERIMENTS) if args.name == "all" else [args.name]
     experiments = [get(n) for n in names]
+    if args.name == "all":  # what cannot run on this clock or robot is left out, and said so; a named one is refused
+        mode = resolve_mode(args.mode, args.robot_kind)
+        for experiment in [e for e in experiments if refusal(e, mode, args.robot_kind)]:
+            print(f"impctl experiment: skipped {refusal(experiment, mode, args.robot_kind)}", file=sys.stderr)
+            experiments.remove(experiment)
     options = Options(short=args.short, seed=args.seed)
     documents = []
     for experiment in experiments:
