@@ -3,14 +3,20 @@ TOML, and whether the experiment can run that way at all. Pure: no processes, no
 
 ``--robot sim --mode realtime``: the experiment's config with the 1 kHz clock. ``--robot fri-mock``: the FRI
 gateway against fri-mock (always realtime: FRI runs on the robot's clock), with the emulator's settings of
-``deploy/robots/fri-mock.toml`` (its tolerant quality rules, the robot's own external torque for the FT estimator)
-but a 1 ms send period, so that one robot step is one millisecond as in the experiment's script. fri-mock builds
-its plant from ``[gateway]`` and ``[tool]``, so the scene, start pose, joint friction and tool the session asks for
-are the emulated robot's.
+``deploy/robots/fri-mock.toml``: its send period, its tolerant quality rules, the robot's own external torque for
+the FT estimator. fri-mock builds its plant from ``[gateway]`` and ``[tool]``, so the scene, start pose, joint
+friction and tool the session asks for are the emulated robot's.
+
+One FRI step is one send period, so a script timed in 1 ms steps is moved onto the robot's steps (``on_robot_steps``):
+every input keeps its robot time to within one send period, and the session its length in seconds. Why not a 1 ms
+send period: here the composed FRI gateway beside the recorder could not answer fri-mock within 1 ms (90-96 of
+every 100 replies came after the next message, on a loaded 2-core machine), so the emulator never let it command for
+long; at 2 ms 61 of 100 still missed. The 4 ms of fri-mock.toml is what the FRI path is tested at.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -23,8 +29,8 @@ from services.experiments.spec import Experiment, ExperimentError, Session
 MODES = ("lockstep", "realtime")
 ROBOTS = ("sim", "fri-mock")
 FRI_MOCK_CONFIG = Path(__file__).resolve().parents[2] / "deploy" / "robots" / "fri-mock.toml"
-FRI_MOCK_SEND_PERIOD_MS = 1
-"""One robot step per millisecond: the experiments' scripts are timed in 1 ms steps."""
+SCRIPT_PERIOD_MS = 1
+"""The experiments' scripts and step counts are timed in 1 ms steps (the sim gateway's 1 kHz)."""
 
 
 def resolve_mode(mode: str | None, robot: str) -> str:
@@ -63,10 +69,31 @@ def process_config(config: StackConfig, mode: str, robot: str, fri_mock: StackCo
         base = fri_mock or _fri_mock_base()
         gateway["backend"] = "fri"
         changes["fri"] = base.fri
-        changes["fri_mock"] = msgspec.structs.replace(base.fri_mock, send_period_ms=FRI_MOCK_SEND_PERIOD_MS)
+        changes["fri_mock"] = base.fri_mock
         changes["ft"] = msgspec.structs.replace(config.ft, torque_source=base.ft.torque_source)
     changes["gateway"] = msgspec.structs.replace(config.gateway, **gateway)
     return msgspec.structs.replace(config, **changes)
+
+
+def on_robot_steps(session: Session, period_ms: int) -> Session:
+    """``session`` with its script and length in steps of ``period_ms`` instead of ``SCRIPT_PERIOD_MS``: each input
+    at the step nearest its robot time (inputs falling on one step keep their order)."""
+    if period_ms == SCRIPT_PERIOD_MS:
+        return session
+    ratio = SCRIPT_PERIOD_MS / period_ms
+    script: dict[int, list[tuple[str, bytes]]] = {}
+    for seq in sorted(session.script):
+        step = int(round(seq * ratio))
+        for key, body in session.script[seq]:
+            payload = msgspec.json.decode(body)
+            payload["seq"] = step  # stamped for the step it is sent at, as the scenario service stamps it
+            script.setdefault(step, []).append((key, msgspec.json.encode(payload)))
+    return replace(session, script=script, steps=max(1, int(round(session.steps * ratio))))
+
+
+def robot_period_ms(config: StackConfig, robot: str) -> float:
+    """The robot step of ``config`` on ``robot`` [ms]."""
+    return float(config.fri_mock.send_period_ms) if robot == "fri-mock" else 1000.0 / config.gateway.control_rate_hz
 
 
 def _without_none(value: Any) -> Any:

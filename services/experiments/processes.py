@@ -3,10 +3,15 @@ and fri-mock with ``--robot fri-mock``) and ``python -m services.scenario`` with
 
 The config and the script go to a temporary folder as the files a person would write (``launch.py``). The stack
 runs on its own free loopback port and state folder and records into the session's folder under the session's id.
-Its clock runs from the start, so the scenario anchors its script a little after the first state it sees and
-announces that origin on ``events``; once the robot state passes the origin plus the session's steps, the session
-recorder announces the end there too (``session_end``), and stops the launch with SIGINT, which lets the recorder
-finalise. Every process started here is stopped by its PID in a ``finally``, whatever happened.
+Its clock runs from the start, so the scenario (started as soon as the stack is ready, so that its own start-up
+does not compete with the session) anchors its script a little after the first state it sees with the robot under
+control, and announces that origin on ``events``; once the robot state passes the origin plus the session's steps,
+the session recorder announces the end there too (``session_end``), and stops the launch with SIGINT, which lets
+the recorder finalise. Every process started here is stopped by its PID in a ``finally``, whatever happened.
+
+A session the running clock spoiled (an error event such as fri-mock ending commanding when replies came too late,
+or a hold that waits for a person) is not reported: its recording goes to ``discarded/`` beside the others and the
+session is recorded again, up to ``ATTEMPTS`` times in all, each retry said through ``on_retry``.
 """
 
 from __future__ import annotations
@@ -25,14 +30,17 @@ from collections.abc import Callable
 from pathlib import Path
 
 from common.messages import Event, FriResume, RobotState
-from services.experiments.launch import config_toml, process_config, script_toml
+from services.experiments.launch import config_toml, on_robot_steps, process_config, robot_period_ms, script_toml
 from services.experiments.recording import END_EVENT, ORIGIN_EVENT
 from services.experiments.spec import ExperimentError, Session
 
 ROOT = Path(__file__).resolve().parents[2]
-ANCHOR_STEPS = 100
-"""Steps between the first state the scenario sees and its script's step 0 (so that inputs at step 0 and 1 are due
-after it has seen a state)."""
+ANCHOR_STEPS = 250
+"""Steps between the first state the scenario sees under control and its script's step 0: through FRI the
+controller's torque ramps in over 0.1 s after the start guard."""
+ATTEMPTS = 3
+LATCHED_HOLDS = ("reentry", "velocity_limit", "safety_state", "command_mode")
+"""FRI holds that last until a person resumes: a session that runs into one is spoiled."""
 START_TIMEOUT_S = 120.0
 ORIGIN_TIMEOUT_S = 60.0
 COMMANDING_TIMEOUT_S = 60.0
@@ -76,6 +84,10 @@ def _stop(proc: subprocess.Popen | None, first: int = signal.SIGINT, grace_s: fl
             continue
 
 
+class ClockFailure(ExperimentError):
+    """The running clock, not the scenario, spoiled the session: recording it again may succeed."""
+
+
 class _JsonLines:
     """``impctl up --json`` stdout, read on a thread (a launcher whose pipe fills would block)."""
 
@@ -112,6 +124,8 @@ class ProcessSession:
         self.session, self.directory, self.session_id = session, Path(directory).resolve(), session_id
         self.mode, self.robot = mode, robot
         self.config = process_config(session.config, mode, robot)
+        self.period_ms = robot_period_ms(self.config, robot)
+        self.session = on_robot_steps(session, int(self.period_ms)) if robot == "fri-mock" else session
         self.port = free_tcp_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.up: subprocess.Popen | None = None
@@ -131,15 +145,14 @@ class ProcessSession:
             config_path.write_text(config_toml(self.config))
             script_path = tmp_path / "script.toml"
             script_path.write_text(script_toml(self.session))
+            log = tmp_path / "scenario.log"
             try:
                 self._start_up(config_dir, tmp_path)
                 self._connect()
-                if self.robot == "fri-mock":
-                    self._wait_commanding()
                 events = self.client.event_queue()
-                self._start_scenario(config_path, script_path, tmp_path / "scenario.log")
-                origin = self._wait_origin(events, tmp_path / "scenario.log")
-                self._wait_end(origin, events, tmp_path / "scenario.log")
+                self._start_scenario(config_path, script_path, log)
+                origin = self._wait_origin(events, log)
+                self._wait_end(origin, events, log)
                 # Said on the bus, so the recording itself holds where the session ended.
                 self.client.put(self.client.keys.events, Event(
                     level="info", code=END_EVENT, seq=origin + self.session.steps, source=SOURCE,
@@ -152,6 +165,9 @@ class ProcessSession:
                 up_rc = self._stop_up()
             if up_rc not in (0, None):
                 raise self.fail(f"`impctl up` exited with {up_rc} on stopping: {_tail(tmp_path / 'up.err')}")
+        return self.recording()
+
+    def recording(self) -> Path:
         files = sorted(self.directory.glob(f"*_{self.session_id}_*.mcap"))
         if not files:
             raise self.fail(f"the recorder wrote no recording of it into {self.directory}")
@@ -159,6 +175,13 @@ class ProcessSession:
             raise self.fail(f"the recorder split it into {len(files)} files ({', '.join(f.name for f in files)}): an "
                             "experiment's analysis reads one file per session")
         return files[0]
+
+    def discard(self) -> None:
+        """Move what a spoiled attempt recorded out of the way (kept, not reported)."""
+        aside = self.directory / "discarded"
+        for path in self.directory.glob(f"*_{self.session_id}_*.mcap"):
+            aside.mkdir(exist_ok=True)
+            path.rename(aside / path.name)
 
     # -- the steps ------------------------------------------------------------------------------------------
 
@@ -202,27 +225,12 @@ class ProcessSession:
     def _state(self) -> RobotState:
         return self.client.latest_state(timeout_s=5.0)
 
-    def _wait_commanding(self) -> None:
-        """fri-mock: commanding active, no hold, the controller's torque fully ramped in, before the script starts."""
-        deadline = time.monotonic() + COMMANDING_TIMEOUT_S
-        state = self._state()
-        while time.monotonic() < deadline:
-            state = self._state()
-            fri = state.fri
-            if fri is not None and fri.session_state == "COMMANDING_ACTIVE" and fri.hold_reason == "" \
-                    and fri.torque_ramp >= 1.0 and not state.holding:
-                return
-            if fri is not None and fri.hold_reason == "reentry":
-                # A stall of this machine ended the FRI session before the experiment began; it re-entered: resume,
-                # as a person would, since nothing of the session has run yet.
-                self.client.request(self.client.keys.gateway_resume,
-                                    FriResume(source=SOURCE, reason="before the experiment's session"), "gateway")
-            time.sleep(0.1)
-        fri = state.fri
-        seen = "no FRI status" if fri is None else \
-            f"{fri.session_state}, quality {fri.quality}, hold {fri.hold_reason or 'none'}, ramp {fri.torque_ramp:.2f}"
-        raise self.fail(f"fri-mock's session did not reach COMMANDING_ACTIVE with the controller's torque applied "
-                        f"within {COMMANDING_TIMEOUT_S:g} s (last: {seen})")
+    def _resume_if_latched(self, state: RobotState) -> None:
+        """Before the session: a stall of this machine ended the FRI session and it re-entered: resume, as a person
+        would, since nothing of the session has run yet."""
+        if state.fri is not None and state.fri.hold_reason == "reentry":
+            self.client.request(self.client.keys.gateway_resume,
+                                FriResume(source=SOURCE, reason="before the experiment's session"), "gateway")
 
     def _start_scenario(self, config_path: Path, script_path: Path, log_path: Path) -> None:
         argv = [sys.executable, "-m", "services.scenario", "--script", str(script_path), "--config", str(config_path),
@@ -234,26 +242,34 @@ class ProcessSession:
                                              start_new_session=True)
 
     def _wait_origin(self, events, log_path: Path) -> int:
+        """Until the scenario anchors its script (the robot under control); errors before it do not matter."""
         deadline = time.monotonic() + ORIGIN_TIMEOUT_S
+        next_look = 0.0
         while time.monotonic() < deadline:
             try:
-                event = events.get(timeout=0.2)
+                event = events.get(timeout=0.1)
             except queue.Empty:
-                if self.scenario.poll() is not None:
-                    raise self.fail(f"the scenario process exited with {self.scenario.returncode} before its script "
-                                    f"started: {_tail(log_path)}") from None
-                continue
+                event = None
             if isinstance(event, Event) and event.code == ORIGIN_EVENT and event.source == "scenario":
                 return event.seq
+            if self.scenario.poll() is not None:
+                raise self.fail(f"the scenario process exited with {self.scenario.returncode} before its script "
+                                f"started: {_tail(log_path)}")
+            if time.monotonic() >= next_look:
+                self._resume_if_latched(self._state())
+                next_look = time.monotonic() + 0.5
+        state = self._state()
+        held = f"; the robot is held ({state.fri.hold_reason if state.fri else 'watchdog'}, " \
+               f"{state.fri.session_state if state.fri else ''})" if state.holding else ""
         raise self.fail(f"the scenario process announced no origin ({ORIGIN_EVENT} on events) within "
-                        f"{ORIGIN_TIMEOUT_S:g} s: {_tail(log_path) or 'no output'}")
+                        f"{ORIGIN_TIMEOUT_S:g} s{held}: {_tail(log_path) or 'no output'}")
 
     def _wait_end(self, origin: int, events, log_path: Path) -> None:
-        """Until the robot state passes the session's last step; an input the stack refused ends it at once."""
+        """Until the robot state passes the session's last step; an error, or a hold that waits for a person, ends
+        it at once."""
         end = origin + self.session.steps
+        period_s = self.period_ms * 1e-3
         # Robot time runs at about wall time; a loaded machine may run it slower (the clock re-anchors when stalled).
-        period_s = self.config.fri_mock.send_period_ms * 1e-3 if self.robot == "fri-mock" \
-            else 1.0 / self.config.gateway.control_rate_hz
         limit_s = 30.0 + 3.0 * self.session.steps * period_s
         deadline = time.monotonic() + limit_s
         seq = origin
@@ -263,19 +279,37 @@ class ProcessSession:
             except queue.Empty:
                 event = None
             if isinstance(event, Event) and event.level == "error":
-                raise self.fail(f"{event.source} reported {event.code} during the session: {event.message}")
+                kind = ExperimentError if event.code == "scenario_input_refused" else ClockFailure
+                raise kind(f"session {self.session_id} ({self.mode}, {self.robot}): {event.source} reported "
+                           f"{event.code} during the session: {event.message}")
             if self.scenario.poll() is not None:
                 raise self.fail(f"the scenario process exited with {self.scenario.returncode} during the session: "
                                 f"{_tail(log_path)}")
             if self.up.poll() is not None:
                 raise self.fail(f"`impctl up` exited with {self.up.returncode} during the session: {_tail(self._up_err)}")
-            seq = self._state().seq
+            state = self._state()
+            seq = state.seq
+            if state.fri is not None and state.fri.hold_reason in LATCHED_HOLDS:
+                raise ClockFailure(f"session {self.session_id} ({self.mode}, {self.robot}): the FRI gateway holds the "
+                                   f"arm ({state.fri.hold_reason}) at step {seq - origin} of the session")
             if seq > end:
                 return
         raise self.fail(f"the robot state reached step {seq - origin} of {self.session.steps} within {limit_s:.0f} s: "
                         "the clock did not get to the session's end")
 
 
-def record_processes(session: Session, directory: Path, session_id: str, *, mode: str, robot: str) -> Path:
-    """Run ``session`` through ``impctl up`` and the scenario process; return its recording."""
-    return ProcessSession(session, directory, session_id, mode=mode, robot=robot).run()
+def record_processes(session: Session, directory: Path, session_id: str, *, mode: str, robot: str,
+                     on_retry: Callable[[str], None] | None = None) -> Path:
+    """Run ``session`` through ``impctl up`` and the scenario process; return its recording. A session the clock
+    spoiled is recorded again (``ATTEMPTS`` in all); ``on_retry`` hears why each time."""
+    for attempt in range(1, ATTEMPTS + 1):
+        recorder = ProcessSession(session, directory, session_id, mode=mode, robot=robot)
+        try:
+            return recorder.run()
+        except ClockFailure as exc:
+            recorder.discard()
+            if attempt == ATTEMPTS:
+                raise ExperimentError(f"{exc} (attempt {attempt} of {ATTEMPTS}: given up)") from None
+            if on_retry is not None:
+                on_retry(f"{exc} (attempt {attempt} of {ATTEMPTS}: recording it again)")
+    raise AssertionError("unreachable")

@@ -74,8 +74,11 @@ def clock_summary(data: SessionData) -> dict[str, Any]:
     seq, state = data.state["seq"], data.state
     steps = int((data.end_seq if data.end_seq is not None else seq[-1]) - seq[0] + 1) if len(seq) else 0
     delta = (lambda k: int(state[k][-1] - state[k][0])) if len(seq) else (lambda k: 0)
-    return {"steps": steps, "states": len(seq), "held_steps": int(state["holding"].sum()) if len(seq) else 0,
-            "cycles_late": delta("cycles_late"), "cycles_missed": delta("cycles_missed")}
+    fri = data.config.gateway.backend == "fri"
+    return {"period_ms": data.period_s * 1e3, "steps": steps, "states": len(seq),
+            "held_steps": int(state["holding"].sum()) if len(seq) else 0,
+            "cycles_late": delta("cycles_late"), "cycles_missed": delta("cycles_missed"),
+            "fri_replied_share": float(state["fri_replied"].mean()) if fri and len(seq) else None}
 
 
 def analyse_files(experiment: Experiment, datas: list[SessionData]) -> tuple[list[dict[str, Any]], Summary]:
@@ -89,12 +92,15 @@ def _clock_lines(per_session: list[dict[str, Any]], mode: str, robot: str) -> li
     if mode == "lockstep":
         return lines
     lines += ["On a running clock a state can be lost on the way to the recorder, and the robot held when commands "
-              "came too late; per session:", "", "| session | steps | states recorded | held steps | late cycles | "
-              "missed cycles |", "|---|---|---|---|---|---|"]
+              "came too late; per session (late and missed cycles: the sim gateway's count; replied: the share of "
+              "FRI states the gateway answered):", "",
+              "| session | step [ms] | steps | states recorded | held steps | late cycles | missed cycles | replied |",
+              "|---|---|---|---|---|---|---|---|"]
     for m in per_session:
         c = m["clock"]
-        lines.append(f"| {m['label']} | {c['steps']} | {c['states']} | {c['held_steps']} | {c['cycles_late']} | "
-                     f"{c['cycles_missed']} |")
+        replied = "-" if c["fri_replied_share"] is None else f"{c['fri_replied_share'] * 100:.1f} %"
+        lines.append(f"| {m['label']} | {c['period_ms']:g} | {c['steps']} | {c['states']} | {c['held_steps']} | "
+                     f"{c['cycles_late']} | {c['cycles_missed']} | {replied} |")
     return [*lines, ""]
 
 
@@ -168,6 +174,12 @@ def run_experiment(experiment: Experiment, root: Path, options: Options | None =
         suffix += 1
         outdir = root / experiment.name / f"{stamp}-{suffix}"
     outdir.mkdir(parents=True)
+    retries: list[str] = []
+
+    def retried(why: str) -> None:
+        retries.append(why)
+        print(f"impctl experiment: {why}", file=sys.stderr, flush=True)
+
     total, done = len(sessions) * runs, 0
     run_files: list[list[Path]] = []
     for k in range(1, runs + 1):
@@ -177,18 +189,22 @@ def run_experiment(experiment: Experiment, root: Path, options: Options | None =
         for session in sessions:
             if progress:
                 progress(done, total, f"{experiment.name} {session.label}" + (f" run {k}" if runs > 1 else ""))
-            files.append(record(session, directory, f"{experiment.name}--{session.label}", mode=mode, robot=robot))
+            files.append(record(session, directory, f"{experiment.name}--{session.label}", mode=mode, robot=robot,
+                                on_retry=retried))
             done += 1
         run_files.append(files)
     if progress:
         progress(total, total, f"{experiment.name} done")
+    # Said in the report: which sessions the clock spoiled and were recorded again (their files are in discarded/).
+    retry_lines = ["## Sessions recorded again", "", *[f"- {why}" for why in retries], ""] if retries else []
     if runs == 1:
-        outcome = report_files(experiment, run_files[0], outdir)
+        outcome = report_files(experiment, run_files[0], outdir, extra={"retries": retries}, extra_lines=retry_lines)
     else:
         documents = [report_files(experiment, files, outdir / f"run{k}").document for k, files in enumerate(run_files, 1)]
         digests = [[s["digest"] for s in d["sessions"]] for d in documents]
         identical = all(d == digests[0] for d in digests)
-        extra = {"runs": runs, "commands_identical": identical, "digests": digests, "spread": _spread(documents)}
+        extra = {"runs": runs, "commands_identical": identical, "digests": digests, "spread": _spread(documents),
+                 "retries": retries}
         lines = ["## Repeatability", ""]
         if mode == "lockstep":
             lines += [f"{runs} runs, lockstep. Commands of every session identical across runs: "
@@ -201,7 +217,7 @@ def run_experiment(experiment: Experiment, root: Path, options: Options | None =
         lines += ["", "| metric | mean | standard deviation |", "|---|---|---|"]
         lines += [f"| {n} | {s['mean']:.6g} | {s['std']:.3g} |" for n, s in extra["spread"].items()]
         lines.append("")
-        outcome = report_files(experiment, run_files[0], outdir, extra=extra, extra_lines=lines)
+        outcome = report_files(experiment, run_files[0], outdir, extra=extra, extra_lines=[*lines, *retry_lines])
         outcome.files = [f for files in run_files for f in files]
     write_index(root)
     return outcome

@@ -8,17 +8,20 @@ processes: ``impctl up`` and the scenario service (``processes.py``).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 from services.experiments.spec import ExperimentError, Session
 
 
-def record(session: Session, directory: Path, session_id: str, *, mode: str = "lockstep", robot: str = "sim") -> Path:
-    """Run ``session`` on ``mode`` through ``robot`` and return its recording."""
+def record(session: Session, directory: Path, session_id: str, *, mode: str = "lockstep", robot: str = "sim",
+           on_retry: Callable[[str], None] | None = None) -> Path:
+    """Run ``session`` on ``mode`` through ``robot`` and return its recording (``on_retry``: why a session the
+    running clock spoiled is recorded again)."""
     if mode != "lockstep" or robot != "sim":
         from services.experiments.processes import record_processes
 
-        return record_processes(session, directory, session_id, mode=mode, robot=robot)
+        return record_processes(session, directory, session_id, mode=mode, robot=robot, on_retry=on_retry)
     from services.composed import record_composed_session  # the one place that names the composition
 
     try:

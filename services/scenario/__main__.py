@@ -1,5 +1,6 @@
 """``python -m services.scenario --script FILE``: a scripted session, as a lockstep participant (or, with
-``--anchor STEPS``, beside a clock that already runs: the script starts STEPS after the first state seen)."""
+``--anchor STEPS``, beside a clock that already runs: the script starts STEPS after the first state seen under
+control)."""
 
 import sys
 
@@ -9,8 +10,9 @@ from services.runtime import run_service
 def _extra(parser):
     parser.add_argument("--script", required=True, help="scenario TOML ([[step]] at_seq, key, payload)")
     parser.add_argument("--anchor", type=int, metavar="STEPS",
-                        help="put the script's step 0 this many steps after the first robot state seen, and announce "
-                             "it on events (scenario_origin): for a realtime or FRI clock that runs already")
+                        help="put the script's step 0 this many steps after the first robot state seen that is not "
+                             "held, and announce it on events (scenario_origin): for a realtime or FRI clock that runs "
+                             "already")
 
 
 def _build(bus, config, args):

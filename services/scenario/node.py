@@ -5,9 +5,10 @@ On state k it sends the inputs scheduled for k, waiting for the controller's con
 that ack, so every input is queued before the state it acts on: runs are bit-for-bit repeatable.
 
 ``anchor`` (realtime, or the robot through FRI): the clock has been running since the stack started, so the
-script's step 0 is put ``anchor`` steps after the first state this node sees; every input is re-stamped with
-its step there, and the origin is announced once on ``events`` (``scenario_origin``, ``seq`` = the origin) so
-that a recording says where its session begins. Inputs whose state never arrived (a state lost on the way)
+script's step 0 is put ``anchor`` steps after the first state this node sees with the robot under control (not
+held: through FRI, once commanding is active and the start guard is over); every input is re-stamped with its
+step there, and the origin is announced once on ``events`` (``scenario_origin``, ``seq`` = the origin) so that a
+recording says where its session begins. Inputs whose state never arrived (a state lost on the way)
 go with the next state that does, never not at all.
 """
 
@@ -60,6 +61,8 @@ class ScenarioNode:
         except InvalidMessage:
             return
         if self.origin is None:
+            if state.holding:
+                return  # not under control yet: the script waits
             self.origin = state.seq + self.anchor
             self.script = anchored(self.script, self.origin)
             self.last_seq = state.seq
