@@ -130,8 +130,10 @@ def test_list_names_every_experiment(capsys):
 def test_bad_requests_are_one_line_errors(tmp_path, capsys):
     assert cli.main(["experiment", "run", "nope", "--root", str(tmp_path)]) == 1
     assert "no experiment 'nope': use one of tracking" in capsys.readouterr().err
-    assert cli.main(["experiment", "run", "tracking", "--mode", "realtime", "--root", str(tmp_path)]) == 1
-    assert "only the composed lockstep simulation" in capsys.readouterr().err
+    assert cli.main(["experiment", "run", "tracking", "--mode", "lockstep", "--robot", "fri-mock", "--root",
+                     str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "FRI runs on the robot's clock, it has no lockstep" in err
     assert cli.main(["experiment", "report", str(tmp_path / "missing.mcap")]) == 1
     assert "missing.mcap: no such recording" in capsys.readouterr().err
     bad = tmp_path / "bad.mcap"
@@ -161,3 +163,69 @@ def test_peg_scenes_compile_with_the_peg_on_the_tool_and_step_without_warnings(s
     for _ in range(500):
         mujoco.mj_step(model, data)
     assert all(w.number == 0 for w in data.warning) and np.all(np.isfinite(data.qpos))
+
+
+@pytest.mark.parametrize("args", [["--mode", "realtime"], ["--robot", "fri-mock"]])
+def test_an_experiment_that_needs_lockstep_is_refused_on_a_running_clock_in_one_line(tmp_path, capsys, args):
+    assert cli.main(["experiment", "run", "delay", "--short", *args, "--root", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    assert "delay cannot run with --mode realtime" in err and "exact delays of k steps" in err
+    assert not list(tmp_path.iterdir())  # refused before anything ran or was written
+
+
+def test_the_session_config_and_script_for_the_processes_load_back_exactly():
+    from services.experiments import get
+    from services.experiments.launch import config_toml, on_robot_steps, process_config, script_toml
+    from services.experiments.spec import Options
+
+    session = get("sliding").sessions(Options(short=True))[0]
+    sim = process_config(session.config, "realtime", "sim")
+    assert sim.gateway.mode == "realtime" and sim.gateway.backend == "sim" and sim.controller == session.config.controller
+    fri = process_config(session.config, "realtime", "fri-mock")
+    assert fri.gateway.backend == "fri" and fri.gateway.initial_q_rad == session.config.gateway.initial_q_rad
+    assert fri.fri_mock.send_period_ms == 4 and fri.fri_mock.fair_missing_fraction == 0.4  # as deploy/robots/fri-mock.toml
+    assert fri.ft.torque_source == "robot"
+    from common.config import load_config
+
+    assert load_config(text=config_toml(fri)) == fri
+    assert load_script(text=script_toml(session)) == session.script
+    moved = on_robot_steps(session, 4)
+    assert moved.steps == round(session.steps / 4) and sorted(moved.script) == [0, 200]  # 1 ms and 0.8 s, in 4 ms steps
+    assert [k for k, _ in moved.script[0]] == ["controller/reference", "controller/wrench"]
+    assert json.loads(moved.script[200][0][1])["seq"] == 200
+    assert load_script(text=script_toml(moved)) == moved.script
+
+
+def test_an_anchored_scenario_starts_once_the_robot_is_under_control_and_sends_what_a_lost_state_held():
+    from common.bus import LocalBus
+    from common.keys import Keys
+    from common.messages import Event, Pose, RobotState
+    from services.scenario.node import ORIGIN_EVENT, ScenarioNode
+
+    keys = Keys("lab", "iiwa")
+    bus = LocalBus()
+    sent: list[tuple[str, dict]] = []
+    bus.subscribe(f"{keys.prefix}/sim/perturb", lambda k, p: sent.append((k, json.loads(p))))
+    events: list[Event] = []
+    bus.subscribe(keys.events, lambda k, p: events.append(msgspec.json.decode(p, type=Event)))
+    script = (Script().at(0.0, "sim/perturb", wrench=[1.0, 0, 0, 0, 0, 0], duration_s=0.1)
+              .at(0.003, "sim/perturb", wrench=[2.0, 0, 0, 0, 0, 0], duration_s=0.1)).build()
+    ScenarioNode(bus, keys, script, ack=False, anchor=10)
+    pose = Pose(position_m=[0.0, 0.0, 0.0], quat_wxyz=[1.0, 0.0, 0.0, 0.0])
+
+    def state(seq: int, holding: bool = False) -> None:
+        bus.publisher(keys.state)(msgspec.json.encode(RobotState(
+            seq=seq, q_rad=[0.0] * 7, dq_rad_s=[0.0] * 7, tau_measured_nm=[0.0] * 7, tau_commanded_nm=[0.0] * 7,
+            tau_external_nm=[0.0] * 7, pose_flange_base=pose, pose_tool_base=pose, holding=holding)))
+
+    state(500, holding=True)  # held: the script does not start
+    assert not events
+    state(600)
+    assert [(e.code, e.seq) for e in events] == [(ORIGIN_EVENT, 610)]
+    state(609)
+    assert not sent
+    state(610)
+    state(615)  # 611..614 were lost on the way: the input of 613 still goes
+    assert [(p["wrench"][0], p["seq"]) for _, p in sent] == [(1.0, 610), (2.0, 613)]
+    bus.close()

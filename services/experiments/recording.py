@@ -57,6 +57,8 @@ class SessionData:
     """Raw ``robot/command`` payloads in file order (the repeatability digest)."""
     origin_seq: int = 0
     """The step the session began at (0 for a lockstep session; see the module's doc)."""
+    origin_stamp_ns: int = 0
+    """Robot time of the first state of the session."""
     end_seq: int | None = None
 
     @property
@@ -157,7 +159,8 @@ def load_session(path: str | Path) -> SessionData:
         if not lists["robot/state"]:
             raise RecordingError(f"{path}: no robot/state between the session's origin (step {origin}) and its end")
     period = lists["robot/state"][0].sample_time_s or 1.0 / config.gateway.control_rate_hz
-    data = SessionData(path, session.get("session_id", path.stem), config, period, origin_seq=origin, end_seq=end)
+    data = SessionData(path, session.get("session_id", path.stem), config, period, origin_seq=origin, end_seq=end,
+                       origin_stamp_ns=min(m.stamp_ns for m in lists["robot/state"]) if origin else 0)
     data.state = _rows(lists["robot/state"], {
         "stamp_s": lambda m: m.stamp_ns * 1e-9, "q": lambda m: m.q_rad, "dq": lambda m: m.dq_rad_s,
         "tau_commanded": lambda m: m.tau_commanded_nm, "tau_measured": lambda m: m.tau_measured_nm,

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from services.experiments.recording import SessionData, load_session
@@ -29,9 +30,15 @@ Progress = Callable[[int, int, str], None]
 
 
 def command_digest(data: SessionData) -> str:
-    """SHA-256 over the session's ``robot/command`` payloads in order: equal digests mean identical commands."""
+    """SHA-256 over the session's ``robot/command`` payloads in order: equal digests mean identical commands. A
+    session on a running clock starts at a different step each time: its headers are counted from its origin."""
     h = hashlib.sha256()
     for payload in data.commands:
+        if data.origin_seq:
+            command = msgspec.json.decode(payload)
+            command["seq"] -= data.origin_seq
+            command["stamp_ns"] = command.get("stamp_ns", 0) - data.origin_stamp_ns
+            payload = msgspec.json.encode(command)
         h.update(len(payload).to_bytes(4, "little"))
         h.update(payload)
     return h.hexdigest()
@@ -132,7 +139,8 @@ def _numbers(value: Any, prefix: str = "") -> dict[str, float]:
     return {}
 
 
-SESSION_IDS = ("session_id", "label", "digest", "file")
+SESSION_IDS = ("session_id", "label", "digest", "file", "clock")
+"""Per-session entries that are not metrics of the experiment (the clock has its own table)."""
 
 
 def _spread(documents: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
@@ -210,9 +218,10 @@ def run_experiment(experiment: Experiment, root: Path, options: Options | None =
             lines += [f"{runs} runs, lockstep. Commands of every session identical across runs: "
                       f"**{'yes' if identical else 'no'}** (SHA-256 over every `robot/command` payload in order):", ""]
         else:
-            lines += [f"{runs} runs, {mode} through {robot}. On a running clock the commands differ from run to run "
-                      f"(identical: {'yes' if identical else 'no'}); what counts is the spread of each metric below. "
-                      "SHA-256 over every `robot/command` payload in order:", ""]
+            lines += [f"{runs} runs, {mode} through {robot}. On a running clock the commands may differ from run to "
+                      f"run (here identical: **{'yes' if identical else 'no'}**, with each session's headers counted "
+                      "from its origin); what counts is the spread of each metric below. SHA-256 over every "
+                      "`robot/command` payload in order:", ""]
         lines += [f"- run {k}: " + ", ".join(d[:12] for d in row) for k, row in enumerate(digests, 1)]
         lines += ["", "| metric | mean | standard deviation |", "|---|---|---|"]
         lines += [f"| {n} | {s['mean']:.6g} | {s['std']:.3g} |" for n, s in extra["spread"].items()]
