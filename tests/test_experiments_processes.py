@@ -72,8 +72,6 @@ def test_tracking_through_fri_mock_from_the_command_line(tmp_path, capsys):
     doc = json.loads(capsys.readouterr().out)
     assert (doc["mode"], doc["robot"]) == ("realtime", "fri-mock")
     _session_checks(doc, 4.0)  # fri-mock.toml's send period: the script moved onto 4 ms steps
-    for s in doc["sessions"]:
-        assert s["clock"]["fri_replied_share"] > 0.9
     data = load_session(next(p for p in (tmp_path / "tracking").rglob("*K1000-z1_000.mcap") if p.parent.name != "discarded"))
     assert data.config.gateway.backend == "fri" and data.config.fri_mock.send_period_ms == 4
     assert len(data.truth["seq"]) > 0 and data.truth["seq"][0] >= data.origin_seq  # fri-mock's truth on the gateway's steps

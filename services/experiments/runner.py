@@ -81,11 +81,9 @@ def clock_summary(data: SessionData) -> dict[str, Any]:
     seq, state = data.state["seq"], data.state
     steps = int((data.end_seq if data.end_seq is not None else seq[-1]) - seq[0] + 1) if len(seq) else 0
     delta = (lambda k: int(state[k][-1] - state[k][0])) if len(seq) else (lambda k: 0)
-    fri = data.config.gateway.backend == "fri"
     return {"period_ms": data.period_s * 1e3, "steps": steps, "states": len(seq),
             "held_steps": int(state["holding"].sum()) if len(seq) else 0,
-            "cycles_late": delta("cycles_late"), "cycles_missed": delta("cycles_missed"),
-            "fri_replied_share": float(state["fri_replied"].mean()) if fri and len(seq) else None}
+            "cycles_late": delta("cycles_late"), "cycles_missed": delta("cycles_missed")}
 
 
 def analyse_files(experiment: Experiment, datas: list[SessionData]) -> tuple[list[dict[str, Any]], Summary]:
@@ -98,16 +96,15 @@ def _clock_lines(per_session: list[dict[str, Any]], mode: str, robot: str) -> li
     lines = ["## Run", "", f"Mode **{mode}**, robot **{robot}**.", ""]
     if mode == "lockstep":
         return lines
-    lines += ["On a running clock a state can be lost on the way to the recorder, and the robot held when commands "
-              "came too late; per session (late and missed cycles: the sim gateway's count; replied: the share of "
-              "FRI states the gateway answered):", "",
-              "| session | step [ms] | steps | states recorded | held steps | late cycles | missed cycles | replied |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += ["Per session: the steps it spans, the states recorded (fewer where the transport lost one, or the FRI "
+              "gateway dropped monitoring messages it could not answer in time), the steps the robot was held, and "
+              "the sim gateway's late and missed cycles:", "",
+              "| session | step [ms] | steps | states recorded | held steps | late cycles | missed cycles |",
+              "|---|---|---|---|---|---|---|"]
     for m in per_session:
         c = m["clock"]
-        replied = "-" if c["fri_replied_share"] is None else f"{c['fri_replied_share'] * 100:.1f} %"
         lines.append(f"| {m['label']} | {c['period_ms']:g} | {c['steps']} | {c['states']} | {c['held_steps']} | "
-                     f"{c['cycles_late']} | {c['cycles_missed']} | {replied} |")
+                     f"{c['cycles_late']} | {c['cycles_missed']} |")
     return [*lines, ""]
 
 

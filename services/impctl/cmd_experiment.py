@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from services.impctl.errors import CliError
@@ -98,14 +100,21 @@ def _run(args: argparse.Namespace) -> int:
             experiments.remove(experiment)
     options = Options(short=args.short, seed=args.seed)
     documents = []
-    for experiment in experiments:
-        progress = None if args.no_progress else progress_bar(sys.stderr)
-        outcome = run_experiment(experiment, args.root, options, runs=args.runs, mode=args.mode,
-                                 robot=args.robot_kind, progress=progress)
-        outcome.document["report"] = str(outcome.report)
-        documents.append(outcome.document)
-        if not getattr(args, "json", False):
-            print(f"report: {outcome.report}")
+    # A SIGTERM ends the run as Ctrl-C does: the processes of a session are stopped by their PIDs on the way out.
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143)) if main else None
+    try:
+        for experiment in experiments:
+            progress = None if args.no_progress else progress_bar(sys.stderr)
+            outcome = run_experiment(experiment, args.root, options, runs=args.runs, mode=args.mode,
+                                     robot=args.robot_kind, progress=progress)
+            outcome.document["report"] = str(outcome.report)
+            documents.append(outcome.document)
+            if not getattr(args, "json", False):
+                print(f"report: {outcome.report}")
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)
     _print_outcome(args, documents)
     return 0 if all(d["passed"] for d in documents) else 1
 
