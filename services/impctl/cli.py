@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import os
 import queue
 import sys
@@ -23,6 +22,7 @@ from common.config import ConfigError
 from impedance_stack.errors import StackError
 from services.impctl import build, cmd_trajectory, render
 from services.impctl.errors import CliError
+from services.impctl.options import print_json
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: Modules that add their own commands: each has ``register(command)``, where ``command(name, func, help,
@@ -172,10 +172,6 @@ def _client(args: argparse.Namespace):
     return open_client(args)
 
 
-def _print_json(data: Any) -> None:
-    print(json.dumps(data), flush=True)
-
-
 def _report(args: argparse.Namespace, result, sent: dict[str, Any], what: str) -> int:
     """Print a submit's outcome; a rejection is an error (exit 1) with the controller's reason."""
     if args.json:
@@ -183,7 +179,7 @@ def _report(args: argparse.Namespace, result, sent: dict[str, Any], what: str) -
                 "warnings": result.warnings, "sent": sent}
         if not result.accepted:
             data["reason"] = result.reason
-        _print_json(data)
+        print_json(data)
     elif result.accepted:
         print(f"accepted: {what}")
         for warning in result.warnings:
@@ -212,7 +208,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     with _client(args) as client:
         data = client.status(window_s=min(1.0, args.timeout))
     if args.json:
-        _print_json(data)
+        print_json(data)
     else:
         print(render.status_table(data))
     return 0
@@ -246,7 +242,7 @@ def cmd_config(args: argparse.Namespace) -> int:
                            f"(impctl status)")
     data = build.given_fields(config)
     if args.json:
-        _print_json(data)
+        print_json(data)
     else:
         print(render.config_table(data))
     return 0
@@ -287,7 +283,7 @@ def cmd_perturb(args: argparse.Namespace, watch_s: float = 0.3) -> int:
                 "sent": build.given_fields(message)}
         if reason is not None:
             data["reason"] = reason
-        _print_json(data)
+        print_json(data)
     elif reason is None:
         what = "clear" if args.clear else f"{render.vec(message.wrench, '{:g}')} on {message.body} for {message.duration_s:g} s"
         print(f"sent: perturbation {what} (no rejection within {watch_s:g} s)")
@@ -314,7 +310,7 @@ def cmd_events(args: argparse.Namespace) -> int:
                 data = event if isinstance(event, dict) else msgspec.to_builtins(event)
                 shown += 1
                 if args.json:
-                    _print_json(data)
+                    print_json(data)
                 else:
                     print(render.event_line(data), flush=True)
         except KeyboardInterrupt:

@@ -7,26 +7,11 @@ the first robot state. A file that cannot be used is one line on stderr and exit
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-from typing import Any
 
 from services.impctl.errors import CliError
+from services.impctl.options import non_negative, print_json
 from services.playback.source import RecordingError
-
-
-def _print_json(data: Any) -> None:
-    print(json.dumps(data), flush=True)
-
-
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not value >= 0.0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number >= 0")
-    return value
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -39,7 +24,7 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def _fps(text: str) -> float:
-    value = _seconds(text)
+    value = non_negative(text)
     if not 0 < value <= 240:
         raise argparse.ArgumentTypeError(f"{text!r} must be > 0 and at most 240 frames per second")
     return value
@@ -69,8 +54,8 @@ def register(command) -> None:
     p.add_argument("--keys", nargs="+", metavar="KEY",
                    help="only lines from these relative keys (patterns: * one chunk, ** any), e.g. robot/state ft/*")
     p.add_argument("--groups", nargs="+", choices=GROUPS, metavar="GROUP", help=f"which figures ({', '.join(GROUPS)})")
-    p.add_argument("--start", type=_seconds, metavar="S", help="from S seconds of robot time")
-    p.add_argument("--end", type=_seconds, metavar="S", help="to S seconds of robot time")
+    p.add_argument("--start", type=non_negative, metavar="S", help="from S seconds of robot time")
+    p.add_argument("--end", type=non_negative, metavar="S", help="to S seconds of robot time")
 
     p = command("render", cmd_render, "render the recorded arm in its MuJoCo scene to an MP4 video",
                 "Set the recorded joint states into the session's own MuJoCo scene (tool and scene from the "
@@ -80,8 +65,8 @@ def register(command) -> None:
     p.add_argument("-o", "--output", default="arm.mp4", metavar="OUT.mp4", help="the video (default: %(default)s)")
     p.add_argument("--fps", type=_fps, default=30.0, help="frames per second of robot time (default: %(default)g)")
     p.add_argument("--size", type=_size, default=(640, 480), metavar="WxH", help="pixels, even (default: 640x480)")
-    p.add_argument("--start", type=_seconds, metavar="S", help="from S seconds of robot time")
-    p.add_argument("--end", type=_seconds, metavar="S", help="to S seconds of robot time")
+    p.add_argument("--start", type=non_negative, metavar="S", help="from S seconds of robot time")
+    p.add_argument("--end", type=non_negative, metavar="S", help="to S seconds of robot time")
     p.add_argument("--camera", metavar="NAME|AZ,EL,DIST[,X,Y,Z]",
                    help="a camera of the scene, or a free camera: azimuth, elevation [deg], distance [m], look-at [m]")
     p.add_argument("--strip", metavar="STRIP.png", help="also write evenly spaced keyframes side by side to a PNG")
@@ -100,7 +85,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     except RecordingError as exc:
         raise CliError(str(exc)) from None
     if args.json:
-        _print_json({"command": "plot", "file": args.file, "figures": {g: str(p) for g, p in paths.items()}})
+        print_json({"command": "plot", "file": args.file, "figures": {g: str(p) for g, p in paths.items()}})
     else:
         for group, path in paths.items():
             print(f"{group:<8}{path}")
@@ -127,7 +112,7 @@ def cmd_render(args: argparse.Namespace) -> int:
             "size": [result.width, result.height], "fps": result.fps, "robot_time_s": result.seconds,
             "render_s": result.render_s, "strip": None if result.strip is None else str(result.strip)}
     if args.json:
-        _print_json(data)
+        print_json(data)
     else:
         rate = result.frames / max(result.render_s, 1e-9)
         print(f"{result.path}: {result.frames} frames, {width}x{height} at {result.fps:g} fps, "

@@ -19,27 +19,14 @@ from pathlib import Path
 from typing import Any
 
 from services.impctl.errors import CliError
+from services.impctl.options import non_negative, print_json
 from services.playback.source import RecordingError
 
 DIFF_ERROR = 2
 
 
-def _print_json(data: Any) -> None:
-    print(json.dumps(data), flush=True)
-
-
-def _positive_or_zero(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not value >= 0.0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number >= 0")
-    return value
-
-
 def _seconds(text: str) -> float:
-    value = _positive_or_zero(text)
+    value = non_negative(text)
     if value == 0.0:
         raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
     return value
@@ -58,8 +45,8 @@ def register(command) -> None:
                    help="key expression to record (repeatable; {prefix} = <ns>/<robot>)")
     p.add_argument("--prefix", metavar="P", help="prefix that keys are relative to (default <ns>/<robot>)")
     p.add_argument("--session-id", metavar="ID", help="session id in the file name")
-    p.add_argument("--split-size-mb", type=_positive_or_zero, metavar="MB", help="start a new file after MB megabytes")
-    p.add_argument("--split-duration", type=_positive_or_zero, metavar="S", help="start a new file after S seconds")
+    p.add_argument("--split-size-mb", type=non_negative, metavar="MB", help="start a new file after MB megabytes")
+    p.add_argument("--split-duration", type=non_negative, metavar="S", help="start a new file after S seconds")
     p.add_argument("--config", metavar="FILE", help="session config (TOML) written into the file's metadata")
 
     p = command("info", cmd_info, "keys, counts, rates, gaps, duration and metadata of a recording")
@@ -78,20 +65,20 @@ def register(command) -> None:
                 "or a get on <prefix>/replay/control with {\"action\": \"pause\"|\"resume\"|\"stop\"|\"status\"}. On a "
                 "secured router it publishes as the user replay, into the replay namespace only (--remap lab=replay).")
     p.add_argument("file", metavar="FILE")
-    p.add_argument("--rate", type=_positive_or_zero, default=1.0, help="speed factor (default 1; 0 = as fast as possible)")
+    p.add_argument("--rate", type=non_negative, default=1.0, help="speed factor (default 1; 0 = as fast as possible)")
     p.add_argument("--loop", nargs="?", type=int, const=0, default=1, metavar="N", help="play N times (no N: until stopped)")
-    p.add_argument("--start", type=_positive_or_zero, metavar="S", help="start S seconds into the recording")
-    p.add_argument("--end", type=_positive_or_zero, metavar="S", help="stop S seconds into the recording")
+    p.add_argument("--start", type=non_negative, metavar="S", help="start S seconds into the recording")
+    p.add_argument("--end", type=non_negative, metavar="S", help="stop S seconds into the recording")
     p.add_argument("--keys", nargs="+", default=[], metavar="EXPR", help="only these keys")
     p.add_argument("--exclude", nargs="+", default=[], metavar="EXPR", help="not these keys")
     p.add_argument("--remap", action="append", default=[], metavar="FROM=TO", help="rename a key prefix (repeatable)")
     p.add_argument("--prefix", default="", metavar="P", help="put P/ in front of every key")
     p.add_argument("--no-queries", action="store_true", help="leave out recorded get payloads (confirmed inputs)")
     p.add_argument("--paused", action="store_true", help="start paused")
-    p.add_argument("--max-lag-ms", type=_positive_or_zero, default=5.0, metavar="MS",
+    p.add_argument("--max-lag-ms", type=non_negative, default=5.0, metavar="MS",
                    help="a message later than this moves the rest of the schedule on instead of the late ones being "
                         "sent back to back (default %(default)s; 0: always catch up)")
-    p.add_argument("--spin-ms", type=_positive_or_zero, default=0.5, metavar="MS",
+    p.add_argument("--spin-ms", type=non_negative, default=0.5, metavar="MS",
                    help="spin (instead of sleeping) the last MS before each deadline (default %(default)s; a large "
                         "value never sleeps: the tightest timing, at the cost of a busy core)")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
@@ -117,15 +104,15 @@ def register(command) -> None:
     p.add_argument("a", metavar="A")
     p.add_argument("b", metavar="B")
     p.add_argument("--tol", action="append", default=[], metavar="PATTERN=ABS[,REL]", help="a tolerance rule (repeatable)")
-    p.add_argument("--abs", type=_positive_or_zero, metavar="X", help="absolute tolerance of every numeric field")
-    p.add_argument("--rel", type=_positive_or_zero, metavar="X", help="relative tolerance of every numeric field")
+    p.add_argument("--abs", type=non_negative, metavar="X", help="absolute tolerance of every numeric field")
+    p.add_argument("--rel", type=non_negative, metavar="X", help="relative tolerance of every numeric field")
     p.add_argument("--tolerances", metavar="FILE", help="TOML file of rules ([[tolerance]] field/abs/rel, ignore = [...])")
     p.add_argument("--ignore", action="append", default=[], metavar="PATTERN", help="fields not compared (repeatable)")
     p.add_argument("--no-default-ignores", action="store_true", help="compare *.tick_compute_us (wall-clock) too")
     p.add_argument("--keys", nargs="+", default=[], metavar="GLOB", help="only these relative keys")
     p.add_argument("--exclude-keys", nargs="+", default=[], metavar="GLOB", help="not these relative keys")
     p.add_argument("--align-time", nargs="+", default=[], metavar="GLOB", help="keys aligned by nearest publish time")
-    p.add_argument("--time-bound-ms", type=_positive_or_zero, default=0.5, metavar="MS",
+    p.add_argument("--time-bound-ms", type=non_negative, default=0.5, metavar="MS",
                    help="largest time difference of a time-aligned pair (default %(default)s ms)")
     p.add_argument("--allow-missing-keys", action="store_true", help="keys in one file only do not fail the diff")
     p.add_argument("--allow-unmatched", action="store_true", help="unmatched messages do not fail the diff")
@@ -173,7 +160,7 @@ def cmd_record(args: argparse.Namespace) -> int:
             _launch_recorder(args, client)
         status = client.recorder_control(args.action, timeout_s=max(args.timeout, 10.0))
     if args.json:
-        _print_json(status)
+        print_json(status)
     else:
         state = f"recording to {status['path']}" if status["recording"] else "not recording"
         print(f"recorder {status['session_id']}: {state}; {status['session_messages']} messages this session, "
@@ -240,7 +227,7 @@ def _record_here(args: argparse.Namespace) -> int:
     summary = {"files": paths, "messages": stats.messages, "gaps": stats.gaps, "missing": stats.missing,
                "keys": stats.as_dict()}
     if args.json:
-        _print_json(summary)
+        print_json(summary)
     else:
         print(f"wrote {', '.join(paths)}: {stats.messages} messages, {stats.gaps} gap(s), {stats.missing} step(s) missing")
     return 0
@@ -257,7 +244,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     except RecordingError as exc:
         raise CliError(str(exc)) from None
     if args.json:
-        _print_json(info)
+        print_json(info)
     else:
         print(format_info(info))
     return 0
@@ -271,7 +258,7 @@ def cmd_recover(args: argparse.Namespace) -> int:
     except RecordingError as exc:
         raise CliError(str(exc)) from None
     if args.json:
-        _print_json(result.as_dict())
+        print_json(result.as_dict())
     else:
         state = "it was complete" if result.complete_before else f"{result.bytes_lost} bytes after the last complete record lost"
         print(f"wrote {result.output}: {result.messages} messages from {result.chunks} complete chunk(s) "
@@ -453,7 +440,7 @@ def _replay(args: argparse.Namespace, recording, replayer, client) -> int:
             "speed_x_realtime": result.speed, "timing_error_us": result.timing_error_us, "stopped": result.stopped,
             "keys": result.keys, "unsubscribed": replayer.unsubscribed, "reanchored": result.reanchored}
     if args.json:
-        _print_json(data)
+        print_json(data)
     else:
         timing = result.timing_error_us
         extra = f", send time error median {timing['median_us']:.0f} us, p99 {timing['p99_us']:.0f} us" if timing else ""
@@ -507,7 +494,7 @@ def cmd_rerun(args: argparse.Namespace) -> int:
     except RecordingError as exc:
         raise CliError(str(exc)) from None
     if args.json:
-        _print_json(result.as_dict())
+        print_json(result.as_dict())
     else:
         print(f"wrote {result.output}: {result.inputs} inputs through the {result.service} core, {result.outputs_new} new "
               f"outputs in place of {result.outputs_recorded} recorded ones, {result.copied} messages copied")
@@ -545,7 +532,7 @@ def cmd_diff(args: argparse.Namespace) -> int:
     except RecordingError as exc:
         raise CliError(str(exc), DIFF_ERROR) from None
     if args.json:
-        _print_json(report)
+        print_json(report)
     else:
         print(format_report(report))
     return report["exit_code"]
