@@ -29,20 +29,59 @@ def readme_zenoh_session(port: int) -> list[str]:
             if line.strip() and not line.startswith("#")]
 
 
-class Stack:
+class Processes:
+    """Processes started here, each with its output in ``<tmp>/<name>.log``; ``stop`` ends exactly those, by PID."""
+
+    def __init__(self, tmp_path: Path) -> None:
+        self.tmp = tmp_path
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._logs: list = []
+        self.env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1"}
+
+    def popen(self, name: str, cmd: list[str], env: dict[str, str] | None = None) -> subprocess.Popen:
+        """Start ``cmd`` from the repository root as ``name``; ``env``: more environment variables for it."""
+        log = open(self.tmp / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
+        self._logs.append(log)
+        proc = subprocess.Popen(cmd, cwd=ROOT, env={**self.env, **(env or {})}, stdout=log, stderr=subprocess.STDOUT)
+        self.procs[name] = proc
+        return proc
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f"{name}.log").read_text(errors="replace")
+
+    def alive(self, name: str) -> bool:
+        return self.procs[name].poll() is None
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        self.procs[name].send_signal(sig)
+        self.procs[name].wait(timeout=10)
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """SIGINT to all, newest first; whatever has not exited within ``timeout_s`` is killed."""
+        for proc in reversed(list(self.procs.values())):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+        for log in self._logs:
+            log.close()
+
+
+class Stack(Processes):
     """A router and services as separate processes; ``stop`` ends exactly those it started."""
 
     def __init__(self, tmp_path: Path, config: dict | None = None) -> None:
+        super().__init__(tmp_path)
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         config = dict(config or {})
         config["bus"] = {"endpoint": self.endpoint}
         self.config_path = tmp_path / "session.toml"
         self.config_path.write_bytes(msgspec.toml.encode(config))
-        self.tmp = tmp_path
-        self.procs: dict[str, subprocess.Popen] = {}
-        self._logs: list = []
-        self.env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1"}
 
     def start(self, service: str, *args: str, name: str | None = None, env: dict[str, str] | None = None) -> subprocess.Popen:
         """Start ``python -m services.<service>``; ``name`` tells two instances of one service apart; ``env``: more
@@ -51,11 +90,7 @@ class Stack:
             cmd = [sys.executable, "-m", "services.router", "--listen", self.endpoint, *args]
         else:
             cmd = [sys.executable, "-m", f"services.{service}", "--config", str(self.config_path), *args]
-        name = name or service
-        log = open(self.tmp / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
-        self._logs.append(log)
-        proc = subprocess.Popen(cmd, cwd=ROOT, env={**self.env, **(env or {})}, stdout=log, stderr=subprocess.STDOUT)
-        self.procs[name] = proc
+        proc = self.popen(name or service, cmd, env)
         if service == "router":
             self._wait_port()
         return proc
@@ -68,26 +103,3 @@ class Stack:
                     return
             time.sleep(0.05)
         raise RuntimeError(f"router did not listen on {self.endpoint}")
-
-    def log(self, service: str) -> str:
-        return (self.tmp / f"{service}.log").read_text(errors="replace")
-
-    def alive(self, service: str) -> bool:
-        return self.procs[service].poll() is None
-
-    def kill(self, service: str, sig: int = signal.SIGKILL) -> None:
-        self.procs[service].send_signal(sig)
-        self.procs[service].wait(timeout=10)
-
-    def stop(self) -> None:
-        for proc in reversed(list(self.procs.values())):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        for proc in self.procs.values():
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
-        for log in self._logs:
-            log.close()

@@ -17,6 +17,7 @@ import os
 import pytest
 
 from bench.bench_faults import SERVICES, router_and_recorder_kill
+from tests.procs import ROOT, Processes, free_port
 
 RECONNECT_BOUND_S = 20.0
 """Every service's liveliness token is back this soon after the router listens again (figures: bench_faults)."""
@@ -101,21 +102,18 @@ def test_control_resumes_after_a_hold_within_the_rate_limit():
 # -- two hosts: network namespaces joined by a veth pair ----------------------------------------------
 
 
-class TwoHosts:
+class TwoHosts(Processes):
     """Two network namespaces made here (robot host, operator host) joined by a veth pair on a private /30; every
     process started in them is stopped by PID and the namespaces are deleted (with their veth) at the end."""
 
     def __init__(self, tmp_path) -> None:
         import secrets as token
-        import subprocess
 
+        super().__init__(tmp_path)
         tag = token.token_hex(3)
         self.robot, self.operator = f"imp-robot-{tag}", f"imp-op-{tag}"
         self.veth_robot, self.veth_operator = f"vr{tag}", f"vo{tag}"
         self.robot_ip, self.operator_ip = "10.213.77.1", "10.213.77.2"
-        self.tmp = tmp_path
-        self.procs: dict[str, subprocess.Popen] = {}
-        self._logs: list = []
         self._made: list[str] = []
 
     def ip(self, *args: str) -> None:
@@ -138,46 +136,20 @@ class TwoHosts:
             self.ip("-n", ns, "link", "set", dev, "up")
 
     def start(self, name: str, ns: str, *argv: str):
-        import subprocess
         import sys
 
-        from tests.procs import ROOT
-
-        log = open(self.tmp / f"{name}.log", "wb")  # noqa: SIM115 - closed in stop
-        self._logs.append(log)
-        env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1", "OPENBLAS_NUM_THREADS": "1"}
-        self.procs[name] = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", *argv], cwd=ROOT, env=env,
-                                            stdout=log, stderr=subprocess.STDOUT)
-        return self.procs[name]
+        return self.popen(name, ["ip", "netns", "exec", ns, sys.executable, "-m", *argv])
 
     def run(self, ns: str, *argv: str, timeout: float = 60):
         import subprocess
         import sys
 
-        from tests.procs import ROOT
-
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
         return subprocess.run(["ip", "netns", "exec", ns, sys.executable, "-m", *argv], cwd=ROOT, env=env,
                               capture_output=True, text=True, timeout=timeout)
 
-    def log(self, name: str) -> str:
-        return (self.tmp / f"{name}.log").read_text(errors="replace")
-
-    def stop(self) -> None:
-        import signal
-        import subprocess
-
-        for proc in reversed(list(self.procs.values())):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        for proc in self.procs.values():
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
-        for log in self._logs:
-            log.close()
+    def stop(self, timeout_s: float = 15.0) -> None:
+        super().stop(timeout_s)  # longer than a local stack's 5 s: these shut down across the veth link
         for ns in self._made:
             try:
                 self.ip("netns", "del", ns)
@@ -202,7 +174,6 @@ def _two_hosts(tmp_path, lossy: bool) -> dict:
     from mcap.reader import make_reader
 
     from bench.bench_faults import analyse_recordings
-    from tests.procs import free_port
 
     hosts = TwoHosts(tmp_path)
     try:
