@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -27,6 +28,42 @@ def readme_zenoh_session(port: int) -> list[str]:
     block = text.split("<!-- zenoh-cli session", 1)[1].split("```sh\n", 1)[1].split("```", 1)[0]
     return [line.replace("127.0.0.1:7447", f"127.0.0.1:{port}") for line in block.splitlines()
             if line.strip() and not line.startswith("#")]
+
+
+def impctl_env() -> dict[str, str]:
+    """The environment for ``python -m services.impctl``: this checkout importable, and this interpreter's
+    directory first on PATH, so that the ``python`` of a compose file's commands is the one running the tests."""
+    bindir = str(Path(sys.executable).parent)
+    return {**os.environ, "PYTHONPATH": str(ROOT), "PATH": bindir + os.pathsep + os.environ.get("PATH", "")}
+
+
+def alive(pid: int) -> bool:
+    """Running and not a zombie (PIDs are not reused within the seconds a test lasts)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def router_and_one(service: str, code: str, restart: str | None = None) -> str:
+    """A compose file of a router and one service, ``python -c code``, that starts once the router is healthy and is
+    healthy itself only when its liveliness token is declared (so a stand-in that never declares one fails start-up)."""
+    policy = f"\n    restart: {restart}" if restart else ""
+    return f"""
+services:
+  router:
+    command: ["python", "-m", "services.router", "--listen", "${{IMP_LISTEN}}"]
+    healthcheck:
+      test: ["CMD", "python", "-m", "services.health", "--listen", "${{IMP_LISTEN}}"]
+  {service}:
+    command: {json.dumps(["python", "-c", code])}{policy}
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-m", "services.health", "--endpoint", "${{IMP_ENDPOINT}}", "--alive", "lab/iiwa/@alive/{service}"]
+"""
 
 
 class Processes:

@@ -29,6 +29,7 @@ from common.messages import ControllerConfig, Pose, RobotState
 from services.impctl import build, cli, render
 from services.impctl.client import SubmitResult, summarize_state
 from services.impctl.launcher import port_in_use
+from tests.procs import alive, router_and_one
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOL_DOWN = [0.0, 0.0, 1.0, 0.0]  # tool z axis pointing down: 180 deg about the base y axis
@@ -269,18 +270,9 @@ def impctl(*argv: str, env: dict[str, str] | None = None, timeout: float = 20.0)
                           cwd=ROOT, env=env or _env(), timeout=timeout)
 
 
-def _alive(pid: int) -> bool:
-    """Running and not a zombie (PIDs are not reused within the seconds a test lasts)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
-
-
 def _kill_leftovers(pids) -> None:
     for pid in pids:
-        if _alive(pid) and b"python" in Path(f"/proc/{pid}/cmdline").read_bytes():
+        if alive(pid) and b"python" in Path(f"/proc/{pid}/cmdline").read_bytes():
             os.kill(pid, signal.SIGKILL)
 
 
@@ -336,7 +328,7 @@ def test_sim_end_to_end(tmp_path):
     try:
         up = lines.wait_for(r"pids: router (\d+), gateway (\d+); Ctrl-C", timeout=60)
         pids = [int(p) for p in up.groups()]
-        assert all(_alive(pid) for pid in pids)
+        assert all(alive(pid) for pid in pids)
 
         first = impctl("--endpoint", endpoint, "--json", "status")
         assert first.returncode == 0, first.stderr
@@ -405,7 +397,7 @@ def test_sim_end_to_end(tmp_path):
         launcher.send_signal(signal.SIGINT)
         assert launcher.wait(timeout=30) == 0
         lines.wait_for(r"impctl up: stopped", timeout=5)
-        assert not [pid for pid in pids if _alive(pid)]
+        assert not [pid for pid in pids if alive(pid)]
     finally:
         if launcher.poll() is None:
             launcher.kill()
@@ -441,20 +433,8 @@ def test_commands_without_services_and_a_service_that_does_not_come_up(tmp_path)
 
     # A controller that never declares its token: the launcher names it, shows its stderr, stops the rest.
     compose = tmp_path / "compose.yaml"
-    compose.write_text("""
-services:
-  router:
-    command: ["python", "-m", "services.router", "--listen", "${IMP_LISTEN}"]
-    healthcheck:
-      test: ["CMD", "python", "-m", "services.health", "--listen", "${IMP_LISTEN}"]
-  controller:
-    command: ["python", "-c", "import sys, time; print('cannot load the model (simulated)', file=sys.stderr); time.sleep(60)"]
-    depends_on:
-      router:
-        condition: service_healthy
-    healthcheck:
-      test: ["CMD", "python", "-m", "services.health", "--endpoint", "${IMP_ENDPOINT}", "--alive", "lab/iiwa/@alive/controller"]
-""")
+    compose.write_text(router_and_one(
+        "controller", "import sys, time; print('cannot load the model (simulated)', file=sys.stderr); time.sleep(60)"))
     result = impctl("up", "-f", str(compose), "--port", str(free_port()), "--start-timeout", "4", "--json",
                     "--state-dir", str(tmp_path / "state"), timeout=60)
     assert result.returncode == 1
@@ -468,7 +448,7 @@ services:
     pids = [child["pid"] for child in stopped["services"].values()]
     try:
         assert sorted(stopped["services"]) == ["controller", "router"]
-        assert not [pid for pid in pids if _alive(pid)]
+        assert not [pid for pid in pids if alive(pid)]
     finally:
         _kill_leftovers(pids)
 

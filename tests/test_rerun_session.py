@@ -18,27 +18,14 @@ import pytest
 
 from services.impctl import cli
 from services.playback.source import open_recording
-from tests.procs import free_port
+from tests.procs import alive, free_port, impctl_env
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _env() -> dict[str, str]:
-    bindir = str(Path(sys.executable).parent)
-    return {**os.environ, "PYTHONPATH": str(ROOT), "PATH": bindir + os.pathsep + os.environ.get("PATH", "")}
-
-
 def _impctl(endpoint: str, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "services.impctl", "--endpoint", endpoint, *args], capture_output=True,
-                          text=True, cwd=ROOT, env=_env(), timeout=90)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
+                          text=True, cwd=ROOT, env=impctl_env(), timeout=90)
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +36,7 @@ def session(tmp_path_factory) -> Path:
     up = subprocess.Popen([sys.executable, "-m", "services.impctl", "up", "--port", str(port), "--recordings",
                            str(tmp / "rec"), "--state-dir", str(tmp / "state"), "--json", "--no-echo",
                            "--no-foxglove"],
-                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT, env=_env())
+                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT, env=impctl_env())
     pids: list[int] = []
     try:
         ready = json.loads(up.stdout.readline())
@@ -80,7 +67,7 @@ def session(tmp_path_factory) -> Path:
             up.wait(timeout=10)
         up.stdout.close()
         for pid in pids:
-            if _alive(pid):
+            if alive(pid):
                 os.kill(pid, signal.SIGKILL)
     files = sorted((tmp / "rec").glob("*.mcap"))
     assert len(files) == 1

@@ -23,18 +23,13 @@ from common.codec import decode
 from common.config import BusConfig
 from common.keys import Keys
 from common.messages import ControllerStatus, JointTorqueCommand, RobotState
-from tests.procs import free_port, readme_zenoh_session
+from tests.procs import free_port, impctl_env, readme_zenoh_session, router_and_one
 
 ROOT = Path(__file__).resolve().parents[1]
 KEYS = Keys()
 STACK = ("router", "recorder", "gateway", "controller", "trajectory", "ft_estimator")
 COMPOSED = ("router", "recorder", "gateway")
 """The processes of the composed layout (the default): the gateway service runs controller, trajectory and FT."""
-
-
-def _env() -> dict[str, str]:
-    bindir = str(Path(sys.executable).parent)
-    return {**os.environ, "PYTHONPATH": str(ROOT), "PATH": bindir + os.pathsep + os.environ.get("PATH", "")}
 
 
 def _alive(pid: int) -> bool:
@@ -80,7 +75,7 @@ class JsonLines:
 
 def _impctl(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "services.impctl", *args], capture_output=True, text=True, cwd=ROOT,
-                          env=_env(), timeout=timeout)
+                          env=impctl_env(), timeout=timeout)
 
 
 def _start_up(tmp_path: Path, *args: str, foxglove_port: int | None = None) -> tuple[subprocess.Popen, JsonLines]:
@@ -89,7 +84,7 @@ def _start_up(tmp_path: Path, *args: str, foxglove_port: int | None = None) -> t
     view = ["--foxglove-port", str(foxglove_port)] if foxglove_port else ["--no-foxglove"]
     up = subprocess.Popen([sys.executable, "-m", "services.impctl", "up", *args, "--state-dir", str(tmp_path / "state"),
                            "--json", "--no-echo", *view], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                          cwd=ROOT, env=_env())
+                          cwd=ROOT, env=impctl_env())
     return up, JsonLines(up)
 
 
@@ -133,7 +128,7 @@ def test_up_as_in_the_readme_zenoh_cli_goal_restart_and_ctrl_c(tmp_path, layout)
         outputs = {}
         for line in readme_zenoh_session(port):
             result = subprocess.run(["bash", "-c", f'{readme_zenoh_session(port)[0]}; {line}'] if not line.startswith("Z=")
-                                    else ["true"], capture_output=True, text=True, timeout=30, env=_env())
+                                    else ["true"], capture_output=True, text=True, timeout=30, env=impctl_env())
             assert result.returncode in (0, 124), (line, result.stderr[-500:])
             outputs[line] = result.stdout
         config_line = next(v for k, v in outputs.items() if "get -s lab/iiwa/controller/config" in k)
@@ -250,21 +245,8 @@ def test_launch_errors_are_one_line(tmp_path):
     assert result.returncode == 1 and "no robot config" in result.stderr and result.stderr.count("\n") == 1
     # A service that dies during start-up (as one without its model would): named, with its last words.
     compose = tmp_path / "compose.yaml"
-    compose.write_text("""
-services:
-  router:
-    command: ["python", "-m", "services.router", "--listen", "${IMP_LISTEN}"]
-    healthcheck:
-      test: ["CMD", "python", "-m", "services.health", "--listen", "${IMP_LISTEN}"]
-  gateway:
-    command: ["python", "-c", "import sys; print('model file not found: iiwa14.xml', file=sys.stderr); sys.exit(2)"]
-    restart: on-failure
-    depends_on:
-      router:
-        condition: service_healthy
-    healthcheck:
-      test: ["CMD", "python", "-m", "services.health", "--endpoint", "${IMP_ENDPOINT}", "--alive", "lab/iiwa/@alive/gateway"]
-""")
+    compose.write_text(router_and_one(
+        "gateway", "import sys; print('model file not found: iiwa14.xml', file=sys.stderr); sys.exit(2)", restart="on-failure"))
     result = _impctl("up", "-f", str(compose), "--port", str(free_port()), "--state-dir", str(tmp_path / "c"), "--no-echo")
     assert result.returncode == 1
     assert "impctl up: gateway exited with code 2 during start-up" in result.stderr

@@ -22,7 +22,7 @@ from mcap.reader import make_reader
 
 from services.impctl.compose import load_compose
 from services.impctl.supervisor import Supervisor, UpOptions, launch_running, process_start_ticks
-from tests.procs import free_port
+from tests.procs import alive, free_port, impctl_env
 
 ROOT = Path(__file__).resolve().parents[1]
 STACK = ("router", "recorder", "gateway")
@@ -43,29 +43,16 @@ PRINTER = "import time\\nwhile True:\\n    print('tock ' * 20, flush=True)\\n   
 STUBBORN = "import signal, time\\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\\nwhile True:\\n    time.sleep(0.05)"
 
 
-def _env() -> dict[str, str]:
-    bindir = str(Path(sys.executable).parent)
-    return {**os.environ, "PYTHONPATH": str(ROOT), "PATH": bindir + os.pathsep + os.environ.get("PATH", "")}
-
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
 def _gone(pids, timeout_s: float) -> list[int]:
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and any(_alive(p) for p in pids):
+    while time.monotonic() < deadline and any(alive(p) for p in pids):
         time.sleep(0.1)
-    return [p for p in pids if _alive(p)]
+    return [p for p in pids if alive(p)]
 
 
 def _kill(pids) -> None:
     for pid in pids:
-        if _alive(pid):
+        if alive(pid):
             os.kill(pid, signal.SIGKILL)
 
 
@@ -81,7 +68,7 @@ class Terminal:
             fcntl.ioctl(0, termios.TIOCSCTTY, 0)
 
         self.shell = subprocess.Popen(["bash", "-c", command], stdin=slave, stdout=slave, stderr=slave, cwd=cwd,
-                                      env=_env(), start_new_session=True, preexec_fn=take_terminal)
+                                      env=impctl_env(), start_new_session=True, preexec_fn=take_terminal)
         os.close(slave)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -126,6 +113,15 @@ class Terminal:
 def _pids(text: str) -> dict[str, int]:
     listed = re.search(r"pids: (.*?); Ctrl-C", text).group(1)
     return {name: int(pid) for name, pid in (item.split() for item in listed.split(", "))}
+
+
+def _wait_ready(up: subprocess.Popen) -> dict[str, int]:
+    """Read a launcher's binary stdout up to its ready line (failing if it exits first); the pids it lists."""
+    ready = b""
+    while b"Ctrl-C to stop" not in ready:
+        ready += up.stdout.readline()
+        assert up.poll() is None, ready
+    return _pids(ready.decode())
 
 
 def _up_command(tmp_path: Path, *args: str) -> str:
@@ -187,14 +183,10 @@ def test_closing_the_terminal_stops_the_launch(tmp_path):
 def test_a_stalled_reader_never_keeps_the_launch_from_stopping(tmp_path):
     # stderr (the services' echoed output, 20 kB/s here) is a pipe nobody reads: it is full within seconds.
     up = subprocess.Popen(_up_command(tmp_path, "-f", str(_chatty(tmp_path)), "--port", str(free_port())).split(),
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=_env())
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=impctl_env())
     reader = threading.Thread()
     try:
-        ready = b""
-        while b"Ctrl-C to stop" not in ready:
-            ready += up.stdout.readline()
-            assert up.poll() is None, ready
-        pids = _pids(ready.decode())
+        pids = _wait_ready(up)
         reader = threading.Thread(target=up.stdout.read, daemon=True)
         reader.start()
         time.sleep(5.0)
@@ -218,13 +210,9 @@ def test_a_stalled_reader_never_keeps_the_launch_from_stopping(tmp_path):
 def test_a_broken_stdout_stops_the_launch_and_a_second_sigterm_hurries_it(tmp_path):
     # `impctl up | head -1`: the reader goes away; the launch stops as SIGPIPE would stop any program.
     up = subprocess.Popen(_up_command(tmp_path, "-f", str(_chatty(tmp_path)), "--port", str(free_port()), "--no-echo")
-                          .split(), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, cwd=ROOT, env=_env())
+                          .split(), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, cwd=ROOT, env=impctl_env())
     try:
-        ready = b""
-        while b"Ctrl-C to stop" not in ready:
-            ready += up.stdout.readline()
-            assert up.poll() is None, ready
-        pids = _pids(ready.decode())
+        pids = _wait_ready(up)
         up.stdout.close()  # the next status line meets a closed pipe
         assert up.wait(timeout=30) == 0
         assert _gone(pids.values(), 10) == []
@@ -236,7 +224,7 @@ def test_a_broken_stdout_stops_the_launch_and_a_second_sigterm_hurries_it(tmp_pa
     # A service that ignores SIGINT keeps the first stop waiting its grace period; a second SIGTERM cuts it short.
     compose = _chatty(tmp_path, second=STUBBORN)
     up = subprocess.Popen(_up_command(tmp_path, "-f", str(compose), "--port", str(free_port()), "--json", "--no-echo")
-                          .split(), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, cwd=ROOT, env=_env(), text=True)
+                          .split(), stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, cwd=ROOT, env=impctl_env(), text=True)
     try:
         line = json.loads(up.stdout.readline())
         while line["event"] != "ready":
@@ -298,6 +286,6 @@ def test_a_stale_launch_state_does_not_block_the_next_launch(tmp_path):
         busy.listen()
         port = busy.getsockname()[1]
         result = subprocess.run([sys.executable, "-m", "services.impctl", "up", "--state-dir", str(state), "--port",
-                                 str(port)], capture_output=True, text=True, cwd=ROOT, env=_env(), timeout=60)
+                                 str(port)], capture_output=True, text=True, cwd=ROOT, env=impctl_env(), timeout=60)
     assert "already running" not in result.stderr
     assert f"port {port} on 127.0.0.1 is already in use" in result.stderr  # the next check refused it instead
