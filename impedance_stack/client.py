@@ -24,7 +24,7 @@ from typing import Any
 
 import msgspec
 
-from common.bus import BusError
+from common.bus import Bus, BusError
 from common.codec import InvalidMessage, decode, encode
 from common.config import BusConfig
 from common.keys import Keys
@@ -202,6 +202,35 @@ def _open_bus(endpoint: str, zenoh_config: str | Path | None):
                 os.environ["ZENOH_CONFIG"] = before
 
 
+def confirming_get(bus: Bus, key: str, message: Message, timeout_s: float) -> SubmitResult | None:
+    """Submit ``message`` on ``key`` with a get that carries it: the answer as accepted (with the saturation warnings)
+    or rejected (with the reason), or ``None`` when nobody answered within ``timeout_s`` [s] (what that means is the
+    caller's to say: the client raises, the live view shows it)."""
+    replies = bus.get(key, payload=encode(message), timeout_s=timeout_s)
+    if not replies:
+        return None
+    for _, payload, ok in replies:
+        if not ok:
+            return SubmitResult(key, False, reason=payload.decode("utf-8", errors="replace"))
+    try:
+        body = json.loads(replies[0][1])
+    except ValueError:
+        return SubmitResult(key, False, reason=f"unexpected reply: {replies[0][1][:200]!r}")
+    return SubmitResult(key, bool(body.get("accepted", False)), [str(w) for w in body.get("warnings", [])])
+
+
+def effective_config(bus: Bus, key: str, timeout_s: float) -> ControllerConfig | None:
+    """The controller's effective config from a get on ``key`` (the read-only ``controller/effective_config``), or
+    ``None`` if none answered."""
+    for _, payload, ok in bus.get(key, timeout_s=timeout_s):
+        if ok:
+            try:
+                return decode(payload, ControllerConfig)
+            except InvalidMessage:
+                continue
+    return None
+
+
 class Robot:
     """A client session to the router at ``endpoint``, for the robot ``<ns>/<robot>``.
 
@@ -309,13 +338,7 @@ class Robot:
     def effective_config(self) -> ControllerConfig | None:
         """The controller's effective config, or ``None`` if none answered. Read on the read-only key, which a viewer
         may get on a secured router (a get on ``controller/config`` is an operator's: with a payload it is an update)."""
-        for _, payload, ok in self.bus.get(self.keys.controller_effective_config, timeout_s=self.timeout_s):
-            if ok:
-                try:
-                    return decode(payload, ControllerConfig)
-                except InvalidMessage:
-                    continue
-        return None
+        return effective_config(self.bus, self.keys.controller_effective_config, self.timeout_s)
 
     def config(self) -> ControllerConfig:
         """The controller's effective config; ``NoAnswer`` when no controller answers."""
@@ -337,17 +360,10 @@ class Robot:
 
     def submit(self, key: str, message: Message) -> SubmitResult:
         """Submit an input with a confirming get; raises ``NoAnswer`` when nobody answers, returns the outcome."""
-        replies = self.bus.get(key, payload=encode(message), timeout_s=self.timeout_s)
-        if not replies:
+        result = confirming_get(self.bus, key, message, self.timeout_s)
+        if result is None:
             raise NoAnswer(f"no controller answered on {key} within {self.timeout_s:g} s: {START_HINT}")
-        for _, payload, ok in replies:
-            if not ok:
-                return SubmitResult(key, False, reason=payload.decode("utf-8", errors="replace"))
-        try:
-            body = json.loads(replies[0][1])
-        except ValueError:
-            return SubmitResult(key, False, reason=f"unexpected reply: {replies[0][1][:200]!r}")
-        return SubmitResult(key, bool(body.get("accepted", False)), [str(w) for w in body.get("warnings", [])])
+        return result
 
     def put(self, key: str, message: Message) -> None:
         """Publish without confirmation (inputs that have no confirming get, such as a perturbation)."""

@@ -28,12 +28,13 @@ from foxglove import Channel, MessageSchema, Parameter, ParameterType, Schema, S
 from foxglove.websocket import Capability, ServerListener
 
 from common.bus import Bus
-from common.codec import InvalidMessage, decode, encode
+from common.codec import InvalidMessage, decode
 from common.config import StackConfig
 from common.events import EventSink
 from common.keys import Keys
 from common.messages import ControllerConfig, Message, RobotState, TrajectoryCancel, TrajectoryGoal
 from common.robot_model import SimOptions, load_mujoco
+from impedance_stack.client import confirming_get, effective_config
 from services.foxglove.core import DERIVED, GEOMETRY_TOPIC, LOG_TOPIC, ArmView, channel_specs, encode_json, log_entry, schema_name
 from services.foxglove.parameters import InvalidParameter, config_parameters, partial_update
 from services.recorder.schemas import message_schema
@@ -206,13 +207,7 @@ class FoxgloveNode:
     def effective_config(self) -> ControllerConfig | None:
         """The controller's effective config, or None when no controller answered (read on the read-only key: on a
         secured router this view's user may get it, and a get on ``controller/config`` is an update)."""
-        for _, payload, ok in self.bus.get(self.keys.controller_effective_config, timeout_s=self.timeout_s):
-            if ok:
-                try:
-                    return decode(payload, ControllerConfig)
-                except InvalidMessage:
-                    continue
-        return None
+        return effective_config(self.bus, self.keys.controller_effective_config, self.timeout_s)
 
     def get_parameters(self, names: list[str]) -> list[Parameter]:
         config = self.effective_config()
@@ -262,17 +257,10 @@ class FoxgloveNode:
 
     def submit(self, key: str, message: Message) -> tuple[bool, list[str]]:
         """Submit an input with a get that carries it: ``(accepted, warnings)`` or ``(False, [reason])``."""
-        replies = self.bus.get(key, payload=encode(message), timeout_s=self.timeout_s)
-        if not replies:
+        result = confirming_get(self.bus, key, message, self.timeout_s)
+        if result is None:  # shown in the view, not raised: the view stays up without the service
             return False, [f"nobody answered on {key} within {self.timeout_s:g} s (is the service running?)"]
-        for _, payload, ok in replies:
-            if not ok:
-                return False, [payload.decode("utf-8", errors="replace")]
-        try:
-            body = json.loads(replies[0][1])
-        except ValueError:
-            return False, [f"unexpected reply on {key}: {replies[0][1][:200]!r}"]
-        return bool(body.get("accepted", False)), [str(w) for w in body.get("warnings", [])]
+        return (True, result.warnings) if result.accepted else (False, [result.reason])
 
     def _service(self, relative: str, message_type: type[Message]) -> Service:
         key = f"{self.prefix}/{relative}"
