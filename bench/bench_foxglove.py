@@ -22,16 +22,10 @@ import threading
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-for path in (str(REPO), str(REPO / "bench")):
-    if path not in sys.path:
-        sys.path.insert(0, path)
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from bench_stack import OtherLoad, Table, cpu_model, free_port, note, other_load_note, stats_us, versions  # noqa: E402
+import bench_env  # noqa: F401 - first: sets sys.path and the BLAS threads before numpy loads
+import mujoco
+import numpy as np
+from bench_stack import OtherLoad, Table, cpu_model, free_port, note, other_load_note, stats_us, versions
 
 
 def _states(n: int) -> list:

@@ -31,16 +31,10 @@ import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-for path in (str(REPO), str(REPO / "bench")):
-    if path not in sys.path:
-        sys.path.insert(0, path)
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
-
-import msgspec  # noqa: E402
-import numpy as np  # noqa: E402
-from bench_stack import (  # noqa: E402
+import bench_env  # first: sets sys.path and the BLAS threads before numpy loads
+import msgspec
+import numpy as np
+from bench_stack import (
     NS,
     PERIOD_S,
     StateWatch,
@@ -57,6 +51,8 @@ from bench_stack import (  # noqa: E402
     stats_us,
     stop_pid,
 )
+
+REPO = bench_env.REPO
 
 THESIS_LOOP_US = (900.0, 1000.0)
 """The thesis' controller loop per cycle (Appendix C, Figure C.1): why it ran FRI at 500 Hz."""

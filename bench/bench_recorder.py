@@ -23,16 +23,12 @@ import threading
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-for path in (str(REPO), str(REPO / "bench")):
-    if path not in sys.path:
-        sys.path.insert(0, path)
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import bench_env  # first: sets sys.path and the BLAS threads before numpy loads
+import msgspec
+import numpy as np
+from bench_stack import OtherLoad, Table, child_env, cpu_model, free_port, note, other_load_note, stop_pid, versions
 
-import msgspec  # noqa: E402
-import numpy as np  # noqa: E402
-from bench_stack import OtherLoad, Table, child_env, cpu_model, free_port, note, other_load_note, stop_pid, versions  # noqa: E402
+REPO = bench_env.REPO
 
 LOOPS = 3
 """Passes of the recording in the throughput burst (the copies are byte-identical repeats to the diff)."""
