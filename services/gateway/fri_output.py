@@ -8,14 +8,6 @@ from typing import Protocol
 
 from common.fri import fri_messages_pb2 as pb
 from common.fri import wire
-from common.fri.wire import (
-    COMMANDING_ACTIVE,
-    COMMANDING_WAIT,
-    COUNTER_MODULO,
-    IDLE,
-    N_JOINTS,
-    FriWireError,
-)
 from common.messages import FriStatus, Pose, RobotState
 from services.gateway.fri_session import (
     CMD_CARTESIAN_POSE,
@@ -63,7 +55,7 @@ class ReplyAndState:
     def _build_reply(self, msg: pb.MonitoringMessage, now_ns: int) -> bytes | None:
         r = self.robot
         self._command_age_s = None
-        if r.session == IDLE:
+        if r.session == wire.IDLE:
             self._hold_reason = "not_commanding"
             return None
         self._rx_count += 1
@@ -77,7 +69,7 @@ class ReplyAndState:
         tau: list[float] | None = None
         wrench = False
         mode = r.command_mode
-        if r.session == COMMANDING_ACTIVE:
+        if r.session == wire.COMMANDING_ACTIVE:
             if mode == CMD_TORQUE:
                 if not self._latched and r.safety == SAFETY_NORMAL:
                     self._check_velocity()
@@ -100,10 +92,10 @@ class ReplyAndState:
                         reply.command_data.redundancy.CopyFrom(msg.ipo_data.redundancy)
         else:
             self._hold_reason = "not_commanding"
-            if r.session == COMMANDING_WAIT:
+            if r.session == wire.COMMANDING_WAIT:
                 if mode in (CMD_JOINT_POSITION, CMD_TORQUE, CMD_WRENCH):
                     q_send = r.ipo_q
-                tau = [0.0] * N_JOINTS if mode == CMD_TORQUE else None
+                tau = [0.0] * wire.N_JOINTS if mode == CMD_TORQUE else None
                 wrench = mode == CMD_WRENCH
                 if mode == CMD_CARTESIAN_POSE and msg.ipo_data.HasField("cartesian_pose"):
                     reply.command_data.cartesian_pose.CopyFrom(msg.ipo_data.cartesian_pose)
@@ -119,13 +111,13 @@ class ReplyAndState:
             reply.command_data.wrench_feed_forward.element.extend([0.0] * 6)
         try:
             data = wire.encode_command(reply, self.features)
-        except FriWireError as exc:
+        except wire.FriWireError as exc:
             self._emit("error", "fri_reply_refused", f"reply not sent: {exc}", now_ns=now_ns)
             return None
-        if r.session >= COMMANDING_WAIT and q_send is not None:
+        if r.session >= wire.COMMANDING_WAIT and q_send is not None:
             self._q_sent, self._q_sent_seq = q_send, self.seq
-        self._tau_sent = tau if tau is not None else [0.0] * N_JOINTS
-        self._client_counter = (self._client_counter + 1) % COUNTER_MODULO
+        self._tau_sent = tau if tau is not None else [0.0] * wire.N_JOINTS
+        self._client_counter = (self._client_counter + 1) % wire.COUNTER_MODULO
         self._replied = True
         self._q_sent_reply = q_send
         return data
@@ -146,7 +138,7 @@ class ReplyAndState:
         r = self.robot
         if r.q is None:
             return None
-        zeros = [0.0] * N_JOINTS
+        zeros = [0.0] * wire.N_JOINTS
         if self.kinematics is not None:
             if self._poses_of is not r.q:  # once per message, also when asked before and after the reply
                 self._poses, self._poses_of = self.kinematics.poses(r.q), r.q
@@ -168,7 +160,7 @@ class ReplyAndState:
             send_period_s=r.send_period_s,
             receive_multiplier=r.multiplier,
             robot_sequence_counter=r.counter,
-            client_sequence_counter=(self._client_counter - 1) % COUNTER_MODULO if self._replied else self._client_counter,
+            client_sequence_counter=(self._client_counter - 1) % wire.COUNTER_MODULO if self._replied else self._client_counter,
             replied=self._replied,
             ipo_q_rad=r.ipo_q,
             q_commanded_sent_rad=self._q_sent_reply if self._replied else None,
