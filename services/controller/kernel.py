@@ -180,6 +180,16 @@ def _clamp_norm3(v, limit):
 
 
 @_jit
+def _matvec(A, x, out):
+    """``out = A x``, each row summed from the first column on (the order the kernel's results were pinned in)."""
+    for i in range(A.shape[0]):
+        acc = 0.0
+        for k in range(A.shape[1]):
+            acc += A[i, k] * x[k]
+        out[i] = acc
+
+
+@_jit
 def impedance_torque(J, Minv, nle, g, p, R, q, dq, p_ref, quat_ref, twist, wrench, qn, K, Z, scalars,
                      inertia_damping, dynamic_projector, coriolis, has_twist, out):
     """One evaluation of the impedance law; writes torque, pose, error, damping and wrench into ``out``.
@@ -220,12 +230,11 @@ def impedance_torque(J, Minv, nle, g, p, R, q, dq, p_ref, quat_ref, twist, wrenc
     _clamp_norm3(rot, scalars[SCALAR_CLAMP_R])
 
     # Cartesian velocity error J dq - xdot_d.
-    xdot = np.zeros(6)
-    for i in range(6):
-        acc = 0.0
-        for j in range(n):
-            acc += J[i, j] * dq[j]
-        xdot[i] = acc - twist[i] if has_twist else acc
+    xdot = np.empty(6)
+    _matvec(J, dq, xdot)
+    if has_twist:
+        for i in range(6):
+            xdot[i] -= twist[i]
 
     need_dynamics = inertia_damping or dynamic_projector
     Mi = np.empty((n, n))
@@ -295,16 +304,8 @@ def impedance_torque(J, Minv, nle, g, p, R, q, dq, p_ref, quat_ref, twist, wrenc
     y6 = np.empty(6)
     if dynamic_projector:
         b = np.empty(6)
-        for i in range(6):
-            acc = 0.0
-            for k in range(n):
-                acc += JMinv[i, k] * tau0[k]
-            b[i] = acc
-        for i in range(6):
-            acc = 0.0
-            for k in range(6):
-                acc += Lam[i, k] * b[k]
-            y6[i] = acc
+        _matvec(JMinv, tau0, b)
+        _matvec(Lam, b, y6)
     else:
         A2 = np.empty((6, 6))
         for i in range(6):
@@ -318,16 +319,8 @@ def impedance_torque(J, Minv, nle, g, p, R, q, dq, p_ref, quat_ref, twist, wrenc
         A2inv = np.empty((6, 6))
         cholesky_inverse(A2, A2inv)
         b = np.empty(6)
-        for i in range(6):
-            acc = 0.0
-            for k in range(n):
-                acc += J[i, k] * tau0[k]
-            b[i] = acc
-        for i in range(6):
-            acc = 0.0
-            for k in range(6):
-                acc += A2inv[i, k] * b[k]
-            y6[i] = acc
+        _matvec(J, tau0, b)
+        _matvec(A2inv, b, y6)
     for j in range(n):
         acc = 0.0
         for i in range(6):
