@@ -25,7 +25,7 @@ from common.config import BusConfig
 from common.keys import Keys
 from services.impctl.secrets import USERS, ensure_secrets, read_users
 from services.router.config import RouterConfigError, beyond_loopback, build, check_exposure
-from tests.procs import ROOT, Stack, free_port
+from tests.procs import ROOT, Stack, free_port, impctl_env
 
 KEYS = Keys()
 
@@ -438,7 +438,7 @@ def test_up_secure_runs_the_stack_the_live_view_and_the_readme_session_with_cred
     import asyncio
 
     from tests.test_foxglove_live import STIFFNESS, _connect, _parameter
-    from tests.test_up import COMPOSED, STACK, _end_up, _env, _start_up
+    from tests.test_up import COMPOSED, STACK, _end_up, _start_up
 
     port, view_port = free_port(), free_port()
     endpoint = f"tls/127.0.0.1:{port}"
@@ -465,7 +465,7 @@ def test_up_secure_runs_the_stack_the_live_view_and_the_readme_session_with_cred
             if "=" in line.split()[0]:
                 continue
             result = subprocess.run(["bash", "-c", f"{prelude}; {line}"], capture_output=True, text=True, timeout=60,
-                                    env=_env())
+                                    env=impctl_env())
             assert result.returncode in (0, 124), (line, result.stderr[-500:])
             outputs[line] = result.stdout
         gateway = json.loads(next(v for k, v in outputs.items() if "gateway/config" in k).strip().splitlines()[-1])
@@ -483,7 +483,7 @@ def test_up_secure_runs_the_stack_the_live_view_and_the_readme_session_with_cred
         effective = json.loads(next(v for k, v in outputs.items() if "effective_config" in k).strip().splitlines()[-1])
         assert effective["stiffness_translational_n_m"] == [800.0] * 3  # the viewer read it
         # impctl reads the config on the read-only key: a viewer's status and config show it.
-        as_viewer = {**_env(), "IMP_CREDENTIALS": str(secrets / "credentials" / "viewer.toml")}
+        as_viewer = {**impctl_env(), "IMP_CREDENTIALS": str(secrets / "credentials" / "viewer.toml")}
         status = subprocess.run([sys.executable, "-m", "services.impctl", "--endpoint", endpoint, "--json", "status"],
                                 cwd=ROOT, capture_output=True, text=True, timeout=60, env=as_viewer)
         assert status.returncode == 0, status.stderr
