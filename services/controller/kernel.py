@@ -23,19 +23,8 @@ import math
 import numpy as np
 
 from common.geometry import _SMALL_ANGLE as SMALL_ANGLE  # the series switch of quat_exp, shared
-
-try:
-    import numba
-
-    COMPILED = True
-    _jit = numba.njit(cache=True, nogil=True)
-except ImportError:  # the pure-Python body is kept so that the maths is one text either way
-    numba = None
-    COMPILED = False
-
-    def _jit(fn):
-        return fn
-
+from common.jit import COMPILED  # noqa: F401 - re-exported: callers ask this module whether it compiled
+from common.jit import jit as _jit
 
 #: Layout of the kernel's output buffer: (start, stop) of each part.
 OUT_TAU = (0, 7)
