@@ -118,6 +118,32 @@ def test_a_goal_1e308_m_away_is_rejected_before_it_is_planned(stack, frame):
     assert not ok and reply.startswith(b"pose.position_m has length 1e+308 m: in any frame outside the workspace")
 
 
+def test_a_goal_ruckig_cannot_plan_is_rejected_with_a_reason_and_an_event(stack, monkeypatch):
+    # Was: ruckig answered an error code its Python enum does not name (-101), and the ValueError reached the get
+    # as "-101 is not a valid Result." with no event saying why (found by bench_fuzz.py over 100 000 cases, on a
+    # jerk-limited goal with j_max 0.01 m/s^3). The binding's failure is reproduced here as it showed.
+    import types
+
+    from services.trajectory import profiles
+
+    class Failing:
+        def __init__(self, n):
+            pass
+
+        def calculate(self, inp, trajectory):
+            raise ValueError("-101 is not a valid Result.")
+
+    monkeypatch.setattr(profiles, "ruckig", types.SimpleNamespace(**{**vars(profiles.ruckig), "Ruckig": Failing}))
+    before = len(stack.events)
+    (_, reply, ok), = stack.bus.get(stack.key("trajectory/goal"), payload=(
+        b'{"pose": {"position_m": [0.0, 0.02, 0.0], "quat_wxyz": [1, 0, 0, 0]}, "frame": "relative_base", '
+        b'"profile": "jerk", "j_max_m_s3": 0.01}'))
+    events = [(e.code, e.message) for e in stack.events[before:]]
+    assert not ok and reply.startswith(b"jerk-limited profile cannot be planned: ruckig error (-101"), reply
+    assert [code for code, _ in events] == ["rejected"], events
+    assert "cannot be planned" in events[0][1]
+
+
 def test_a_huge_overlay_normal_keeps_only_its_direction(stack):
     (_, reply, ok), = stack.bus.get(stack.key("trajectory/overlay"), payload=(
         b'{"kind": "circle", "radius_m": 0.01, "speed_m_s": 0.02, "normal": [1e308, 1e308, 0], "frame": "base"}'))

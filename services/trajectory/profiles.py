@@ -155,7 +155,10 @@ class JerkLimited:
         if minimum_duration_s is not None:
             inp.minimum_duration = float(minimum_duration_s)
         self._trajectory = ruckig.Trajectory(n)
-        result = otg.calculate(inp, self._trajectory)
+        try:
+            result = otg.calculate(inp, self._trajectory)
+        except ValueError as exc:  # an error code the binding's Result enum does not name (e.g. -101)
+            raise ProfileError(f"jerk-limited profile cannot be planned: ruckig error ({exc})") from None
         if result not in (ruckig.Result.Working, ruckig.Result.Finished):
             raise ProfileError(f"jerk-limited profile cannot be planned: {result}")
         self.duration_s = float(self._trajectory.duration)
