@@ -154,7 +154,16 @@ def test_compose_file_runs_in_podman_with_the_readme_session_and_a_recording(tmp
                                     env=shell_env)
             assert result.returncode in (0, 124), (line, result.stderr[-500:])
             outputs[line] = result.stdout
-        config = next(v for k, v in outputs.items() if "get -s lab/iiwa/controller/config" in k)
+        get_line = next(k for k in outputs if "get -s lab/iiwa/controller/config" in k)
+        config = outputs[get_line]
+        for _ in range(10):
+            # Seen once in CI, right after the image build loaded the machine: the get answered before the put had
+            # crossed the containers' network. The put must still take effect, within 5 s.
+            if json.loads(config.strip().splitlines()[-1])["stiffness_translational_n_m"] == [800.0] * 3:
+                break
+            time.sleep(0.5)
+            config = subprocess.run(["bash", "-c", f"{lines[0]}; {get_line}"], capture_output=True, text=True,
+                                    timeout=60, env=shell_env).stdout
         assert json.loads(config.strip().splitlines()[-1])["stiffness_translational_n_m"] == [800.0] * 3
         with imp.connect(f"tcp/127.0.0.1:{port}", timeout_s=30.0) as robot:  # the published port, from the host
             assert len(robot.state().q_rad) == 7
