@@ -36,7 +36,9 @@ def _session_checks(document: dict, period_ms: float) -> None:
         assert 0.9 * expected <= clock["states"] <= expected  # a few states may be lost, never more than there were
         assert clock["held_steps"] <= 0.05 * expected
         assert s["duration_s"] == pytest.approx(STEPS_S, abs=0.01)
-        assert 1.3 < s["done_s"] < 1.7  # the 20 cm trapezoid's 1.4 s after the goal at 0.1 s, in robot time
+        # The 20 cm trapezoid's 1.4 s after the goal at 0.1 s, in robot time; on a running clock the settling into
+        # tolerance may take longer (1.715 s seen once in CI on a loaded machine), but not half a second longer.
+        assert 1.3 < s["done_s"] < 2.0
 
 
 def test_tracking_realtime_twice_through_the_processes_reports_mode_robot_and_the_spread(tmp_path):
