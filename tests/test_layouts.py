@@ -279,8 +279,10 @@ def test_fri_composed_at_1_ms_replies_carry_the_torque_of_their_own_state(tmp_pa
         stack.start("gateway", "--layout", "composed")
         bus = ZenohBus(BusConfig(endpoint=stack.endpoint), mode="client")
         watch = Watch(bus)
-        commands: dict[int, list[float]] = {}
-        bus.subscribe(KEYS.command, lambda k, p: commands.setdefault((c := decode(p, JointTorqueCommand)).seq, c.tau_nm))
+        # Raw payloads only, decoded once at the end and new states once each: at 1 kHz on two cores a test that
+        # decodes every message as it comes, or every state on each look, takes the cycles the stack needs.
+        command_payloads: list[bytes] = []
+        bus.subscribe(KEYS.command, lambda k, p: command_payloads.append(p))
         deadline = time.monotonic() + 60
         while len(bus.alive(KEYS.alive_all)) < 4 and time.monotonic() < deadline:
             time.sleep(0.1)
@@ -291,17 +293,24 @@ def test_fri_composed_at_1_ms_replies_carry_the_torque_of_their_own_state(tmp_pa
         bus.session.put(KEYS.wrench, b'{"wrench": [0, 0, 2, 0, 0, 0]}')
         deadline = time.monotonic() + 90
         applied: list[RobotState] = []
+        looked = 0
         while time.monotonic() < deadline and len(applied) < 500:
             time.sleep(0.5)
-            if watch.states and watch.state().fri.hold_reason in ("reentry", "velocity_limit"):
+            new = watch.since(looked)
+            looked += len(new)
+            if new and new[-1].fri.hold_reason in ("reentry", "velocity_limit"):
                 from services.impctl.cli import main as impctl
 
                 impctl(["--endpoint", stack.endpoint, "resume", "--reason", "test"])
-            applied = [s for s in watch.since(0) if s.fri.session_state == "COMMANDING_ACTIVE" and not s.holding
-                       and s.fri.torque_ramp == 1.0]
+            applied += [s for s in new if s.fri.session_state == "COMMANDING_ACTIVE" and not s.holding
+                        and s.fri.torque_ramp == 1.0]
         assert len(applied) >= 500, stack.log("gateway")[-2000:]
         assert applied[0].sample_time_s == pytest.approx(0.001)
         time.sleep(0.5)  # the commands travel apart from the states
+        commands: dict[int, list[float]] = {}
+        for payload in list(command_payloads):
+            command = decode(payload, JointTorqueCommand)
+            commands.setdefault(command.seq, command.tau_nm)
         # Every applied reply carried the command computed from the very state it answered: no age, and exactly
         # the torque the controller published for that step (within the limits, so nothing was clamped).
         assert all(s.fri.command_age_s == 0.0 for s in applied)
