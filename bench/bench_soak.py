@@ -59,7 +59,10 @@ def _growth(samples: list[tuple[float, int, int]], warm_s: float) -> dict:
         return sorted(values)[len(values) // 2]
 
     rss0, rss1 = median([s[1] for s in after[:3]]), median([s[1] for s in after[-3:]])
-    return {"rss_kb_start": rss0, "rss_kb_end": rss1, "rss_growth": (rss1 - rss0) / rss0,
+    # Resident memory at each tenth of the run after the warm-up: a growth that levels off (a high-water mark of
+    # queues and allocator pools) reads differently from one that keeps climbing (a leak).
+    series = [after[min(len(after) - 1, i * (len(after) - 1) // 10)][1] for i in range(11)]
+    return {"rss_kb_start": rss0, "rss_kb_end": rss1, "rss_growth": (rss1 - rss0) / rss0, "rss_kb_series": series,
             "rss_kb_peak": max(s[1] for s in after), "fds_start": median([s[2] for s in after[:3]]),
             "fds_end": median([s[2] for s in after[-3:]])}
 
@@ -164,6 +167,10 @@ def print_report(r: dict) -> None:
         growth = f"{100 * p['rss_growth']:+.1f}%" if p["rss_growth"] is not None else "n/a"
         print(f"{name:14s} {p['rss_kb_start'] or 0:12d} {p['rss_kb_end'] or 0:8d} {growth:>7s} "
               f"{p['fds_start'] or 0:9d} {p['fds_end'] or 0:4d}")
+    print("RSS [MB] at each tenth of the run after the warm-up:")
+    for name, p in r["processes"].items():
+        if p.get("rss_kb_series"):
+            print(f"  {name:14s} " + " ".join(f"{kb / 1024:6.1f}" for kb in p["rss_kb_series"]))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,6 +24,7 @@ from common.bus import Bus
 from common.config import StackConfig
 from common.events import EventSink
 from common.keys import Keys
+from common.memory import release_free_memory
 from services.recorder.taps import tap_queries
 from services.recorder.writer import SessionRecorder
 
@@ -32,6 +33,9 @@ FIFO_CAPACITY = 1 << 17
 """Samples zenoh holds for the writer (about 25 s of a full-speed lockstep session) before it pushes back."""
 ACTIONS = ("start", "stop", "split", "status")
 GAP_EVENT_PERIOD_S = 1.0
+TRIM_PERIOD_S = 5.0
+"""How often the writer hands freed heap memory back to the kernel when it has caught up (see common.memory):
+bursts then leave no lasting resident size behind them."""
 log = logging.getLogger("recorder")
 
 
@@ -190,6 +194,7 @@ class RecorderNode:
         return [self._queue.popleft() for _ in range(len(self._queue))]
 
     def _run(self) -> None:
+        trimmed_at = time.monotonic()
         while True:
             stopping = self._stop.is_set()
             items = self._drain()
@@ -216,6 +221,9 @@ class RecorderNode:
             if stopping and not backlog:
                 return
             if not backlog:
+                if time.monotonic() - trimmed_at >= TRIM_PERIOD_S:
+                    release_free_memory()
+                    trimmed_at = time.monotonic()
                 time.sleep(0.001)
 
     def _undeclare_fifos(self) -> None:
