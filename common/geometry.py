@@ -135,41 +135,24 @@ def quat_from_matrix(R: ArrayLike) -> FloatArray:
     it.  Dividing by the largest component avoids the precision loss that the
     naive trace formula suffers near 180 degree rotations.
     """
-    R = _mat(R, 3, "R")
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    i = int(np.argmax([R[0, 0], R[1, 1], R[2, 2]]))
-    if tr >= R[i, i]:
-        s = 2.0 * np.sqrt(max(1.0 + tr, 0.0))  # s = 4w
-        q = np.array([
-            0.25 * s,
-            (R[2, 1] - R[1, 2]) / s,
-            (R[0, 2] - R[2, 0]) / s,
-            (R[1, 0] - R[0, 1]) / s,
-        ])
+    # On Python floats: the same operations in the same order as on the array (so the same bits), without
+    # NumPy's cost per scalar access (7 -> 3 us, on every published state).
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _mat(R, 3, "R").tolist()
+    tr = r00 + r11 + r22
+    diagonal = [r00, r11, r22]
+    i = diagonal.index(max(diagonal))
+    if tr >= diagonal[i]:
+        s = 2.0 * math.sqrt(max(1.0 + tr, 0.0))  # s = 4w
+        q = np.array([0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s])
     elif i == 0:
-        s = 2.0 * np.sqrt(max(1.0 + R[0, 0] - R[1, 1] - R[2, 2], 0.0))  # s = 4x
-        q = np.array([
-            (R[2, 1] - R[1, 2]) / s,
-            0.25 * s,
-            (R[0, 1] + R[1, 0]) / s,
-            (R[0, 2] + R[2, 0]) / s,
-        ])
+        s = 2.0 * math.sqrt(max(1.0 + r00 - r11 - r22, 0.0))  # s = 4x
+        q = np.array([(r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s])
     elif i == 1:
-        s = 2.0 * np.sqrt(max(1.0 + R[1, 1] - R[0, 0] - R[2, 2], 0.0))  # s = 4y
-        q = np.array([
-            (R[0, 2] - R[2, 0]) / s,
-            (R[0, 1] + R[1, 0]) / s,
-            0.25 * s,
-            (R[1, 2] + R[2, 1]) / s,
-        ])
+        s = 2.0 * math.sqrt(max(1.0 + r11 - r00 - r22, 0.0))  # s = 4y
+        q = np.array([(r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s])
     else:
-        s = 2.0 * np.sqrt(max(1.0 + R[2, 2] - R[0, 0] - R[1, 1], 0.0))  # s = 4z
-        q = np.array([
-            (R[1, 0] - R[0, 1]) / s,
-            (R[0, 2] + R[2, 0]) / s,
-            (R[1, 2] + R[2, 1]) / s,
-            0.25 * s,
-        ])
+        s = 2.0 * math.sqrt(max(1.0 + r22 - r00 - r11, 0.0))  # s = 4z
+        q = np.array([(r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s])
     # Normalising absorbs small non-orthogonality of R; the sign convention
     # w >= 0 makes the result unique except exactly at 180 degrees.
     q = quat_normalize(q)

@@ -33,34 +33,48 @@ ROBOT_SERVICES = ("controller", "trajectory", "ft_estimator")
 
 
 class ReplyPathBus(Bus):
-    """The bus as the controller node sees it inside the FRI gateway's reply path: its subscription to the
-    robot state is kept here instead of subscribed (the gateway calls it with each state before replying), and
-    each command it publishes is also kept, for that reply. Everything else goes to the bus unchanged."""
+    """The bus as the controller node sees it inside the FRI gateway's reply path (the gateway's ``ReplyPath``):
+    its subscription to the robot state is kept here instead of subscribed (the gateway calls ``answer`` with each
+    state before replying), and what it publishes is held until ``release``, after the reply, so that no other
+    core runs before the reply is sent; its command is also kept, for that reply. Everything else goes to the bus
+    unchanged."""
 
     def __init__(self, bus: Bus, keys: Keys) -> None:
         self.bus, self.keys = bus, keys
         self._on_state: Callable[[str, bytes], None] | None = None
         self._command: bytes | None = None
+        self._held: list[tuple[Callable[[bytes], None], bytes]] = []
+        self._answering = False
 
     def answer(self, state: RobotState) -> JointTorqueCommand | None:
         """The controller's command for ``state`` (None when it gave none, e.g. for a repeated state)."""
         self._command = None
-        self._on_state(self.keys.state, encode(state))
+        self._answering = True
+        try:
+            self._on_state(self.keys.state, encode(state))
+        finally:
+            self._answering = False
         return None if self._command is None else decode(self._command, JointTorqueCommand)
 
-    def publisher(self, key: str, *, control: bool = False):
-        # The controller publishes on the reply path's thread: that thread must not take over deliveries to the
-        # other cores (a state queued meanwhile would run the trajectory generator before the reply is sent).
-        aside = getattr(self.bus, "publisher_aside", None)
-        put = aside(key, control=control) if aside is not None else self.bus.publisher(key, control=control)
-        if key != self.keys.command:
-            return put
-
-        def put_command(payload: bytes) -> None:
-            self._command = payload
+    def release(self) -> None:
+        """Publish, in order, what the controller put during the last ``answer``."""
+        held, self._held = self._held, []
+        for put, payload in held:
             put(payload)
 
-        return put_command
+    def publisher(self, key: str, *, control: bool = False):
+        put = self.bus.publisher(key, control=control)
+        is_command = key == self.keys.command
+
+        def put_or_hold(payload: bytes) -> None:
+            if is_command:
+                self._command = payload
+            if self._answering:  # on the reply path: after the reply
+                self._held.append((put, payload))
+            else:  # an input's event or confirmation (a config put, say) goes out at once
+                put(payload)
+
+        return put_or_hold
 
     def subscribe(self, key_expr: str, callback) -> None:
         if key_expr == self.keys.state:
@@ -115,7 +129,7 @@ class Composition:
         if fri:
             from services.gateway.fri_node import FriGatewayNode
 
-            self.gateway = FriGatewayNode(bus, config, answer=self.reply_path.answer if self.reply_path else None)
+            self.gateway = FriGatewayNode(bus, config, reply_path=self.reply_path)
         else:
             from services.gateway.node import GatewayNode
 

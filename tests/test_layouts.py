@@ -326,17 +326,66 @@ def test_fri_composed_at_1_ms_replies_carry_the_torque_of_their_own_state(tmp_pa
         stack.stop()
 
 
-def test_a_put_aside_is_delivered_by_the_bridge_not_by_the_caller():
-    remote = _Remote()
-    bus = BridgedBus(remote)
+class _SendSpy:
+    """The gateway's socket, with each reply's moment noted in ``order``."""
+
+    def __init__(self, sock, order: list) -> None:
+        self._sock, self._order = sock, order
+
+    def sendto(self, data, addr):
+        self._order.append(("reply", threading.current_thread().name))
+        return self._sock.sendto(data, addr)
+
+    def __getattr__(self, name):
+        return getattr(self._sock, name)
+
+
+def test_composed_fri_sends_the_reply_before_any_other_core_runs_then_publishes_on_the_socket_thread():
+    import socket
+
+    import msgspec
+
+    from common.bus import LocalBus
+    from common.config import StackConfig
+    from services.composed import Composition
+    from tests.test_fri_gateway import CMD_ACTIVE, CMD_WAIT, MON_READY, monitoring
+    from tests.test_fri_processes import free_udp_port
+
+    config = msgspec.convert({"gateway": {"backend": "fri", "mode": "realtime"},
+                              "fri": {"bind_address": "127.0.0.1", "port": free_udp_port(), "start_guard_s": 0.0,
+                                      "torque_ramp_s": 0.0}}, StackConfig)
+    bus = LocalBus()
+    composition = Composition(bus, config)
+    node = composition.gateway
+    order: list = []
+    for topic in ("robot/state", "robot/command", "controller/status", "ft/wrench", "trajectory/status"):
+        bus.subscribe(f"{KEYS.prefix}/{topic}", lambda k, p, t=topic: order.append((t, threading.current_thread().name)))
+    node.sock = _SendSpy(node.sock, order)
+    robot = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        threads: list[str] = []
-        done = threading.Event()
-        bus.subscribe("k", lambda k, p: (threads.append(threading.current_thread().name), done.set()))
-        bus.publisher_aside("k")(b"x")
-        assert done.wait(2)
-        assert threads == ["bus-inbox"] and remote.sent == [("k", b"x")]
+        sessions = [MON_READY] * 3 + [CMD_WAIT] * 3 + [CMD_ACTIVE] * 5
+        for counter, session in enumerate(sessions, start=1):
+            order.clear()
+            robot.sendto(monitoring(counter, session), ("127.0.0.1", config.fri.port))
+            node._cycle()  # on this thread, as the socket thread would
+        me = threading.current_thread().name
+        # The last cycle: the reply first, then the state (which runs the estimator and the trajectory generator),
+        # then what the controller published while computing that reply; all on the socket's thread.
+        topics = [t for t, _ in order]
+        assert topics[0] == "reply" and topics[1] == "robot/state", topics
+        assert topics.index("robot/command") > topics.index("ft/wrench") > topics.index("robot/state")
+        assert topics.count("robot/command") == 1 and topics.count("controller/status") == 1
+        assert {thread for _, thread in order} == {me}
+        state = node.core.state()
+        assert state.fri.session_state == "COMMANDING_ACTIVE" and state.fri.command_age_s == 0.0 and not state.holding
+        # Outside the reply path, the controller's outputs are not held: a rejected config says so at once.
+        events: list[bytes] = []
+        bus.subscribe(KEYS.events, lambda k, p: events.append(p))
+        bus.put(f"{KEYS.prefix}/controller/config", b'{"stiffness_translational_n_m": -1}')
+        assert any(b"rejected" in e for e in events), events
     finally:
+        robot.close()
+        node.sock.close()
         bus.close()
 
 

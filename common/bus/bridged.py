@@ -73,18 +73,6 @@ class BridgedBus(LocalBus):
 
         return put
 
-    def publisher_aside(self, key: str, *, control: bool = False) -> Publisher:
-        """A publisher for a thread that must not be held up by deliveries (the FRI reply path): its puts go
-        out as usual, but are delivered inside the process by the inbox thread (or by the thread delivering
-        now), never by the caller."""
-        remote = self._remote_put(key, control)
-
-        def put(payload: bytes) -> None:
-            self._send(remote, payload)
-            self._from_remote(key, payload, None)
-
-        return put
-
     def put(self, key: str, payload: bytes) -> None:
         self._send(self._remote_put(key, True), payload)
         self._deliver(key, payload, None)

@@ -1,7 +1,9 @@
 """fri-mock's thin node: a UDP sender on an absolute schedule, a receiver, and the bus.
 
 Sends one monitoring message every send period to ``[fri_mock] gateway_address:gateway_port`` from its own
-socket (bound to ``bind_address:bind_port``) and takes the replies on the same socket. On the bus it takes
+socket (bound to ``bind_address:bind_port``) and takes the replies on the same socket. A reply is timed from the
+kernel's receive stamp, and the sender takes any reply waiting before it closes a cycle: a real controller is
+hard real time, so this process's own waits for the interpreter must not count as the client's lateness. On the bus it takes
 ``sim/perturb`` (push the simulated arm, as with the sim gateway) and ``fri_mock/control`` (start, stop,
 close, open; put or confirming get), and publishes ``sim/truth`` every cycle, ``fri_mock/status`` every
 0.25 s and its events. Ready when its liveliness token ``@alive/fri_mock`` appears.
@@ -10,7 +12,9 @@ close, open; put or confirming get), and publishes ``sim/truth`` every cycle, ``
 from __future__ import annotations
 
 import gc
+import select
 import socket
+import sys
 import threading
 import time
 
@@ -18,6 +22,7 @@ from common.bus import Bus, serve_input
 from common.codec import InvalidMessage, decode, encode
 from common.config import StackConfig
 from common.events import EventSink
+from common.fri import stamps
 from common.keys import Keys
 from common.messages import FriMockControl
 from services.fri_mock.core import SOURCE, MockController
@@ -47,7 +52,10 @@ class FriMockNode:
         except OSError as exc:
             self.sock.close()
             raise ValueError(f"cannot bind UDP {self.cfg.bind_address}:{self.cfg.bind_port}: {exc.strerror or exc}") from None
-        self.sock.settimeout(0.2)
+        self._kernel_stamps = stamps.enable(self.sock)
+        self.sock.setblocking(False)
+        self._poll = select.poll()
+        self._poll.register(self.sock, select.POLLIN)
         self._put_truth = bus.publisher(self.keys.sim_truth, control=True)
         self._put_status = bus.publisher(self.keys.fri_mock_status)
         bus.subscribe(self.keys.perturb, self._on_perturb)
@@ -95,6 +103,7 @@ class FriMockNode:
             while not self.core.replied and time.perf_counter_ns() < sent_ns + period // 2:
                 time.sleep(0.0001)
             with self._lock:
+                self._take_replies()  # a reply that came in before this send belongs to the cycle it closes
                 payload = self.core.tick(time.perf_counter_ns())
                 sent_ns = time.perf_counter_ns()
                 self.core.mark_sent(sent_ns)
@@ -124,19 +133,31 @@ class FriMockNode:
                 start, k = now, 0
             sleep_until(start + k * period)
 
-    def _recv_loop(self) -> None:
-        while not self._stop.is_set():
+    def _take_replies(self) -> None:
+        """Hand every datagram waiting on the socket to the core, each at its kernel arrival time (on the core's
+        ``perf_counter_ns`` clock); the caller holds the lock, so replies reach the core in arrival order."""
+        while True:
             try:
-                data = self.sock.recv(4096)
-            except TimeoutError:
-                continue
+                data, ancillary, _, _ = self.sock.recvmsg(4096, stamps.ANCILLARY_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return
             except OSError:
                 if self._stop.is_set():
                     return
                 continue  # ICMP port unreachable from an earlier send surfaces here on Linux
             now = time.perf_counter_ns()
+            age_ns = max(0, time.time_ns() - stamps.arrival_ns(ancillary)) if self._kernel_stamps else 0
+            self.core.on_datagram(data, now - age_ns)
+
+    def _recv_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                if not self._poll.poll(200):
+                    continue
+            except InterruptedError:
+                continue
             with self._lock:
-                self.core.on_datagram(data, now)
+                self._take_replies()
                 events = self.core.drain_events()
             for event in events:
                 self.events.publish(event)
@@ -146,6 +167,7 @@ class FriMockNode:
     def start(self) -> None:
         gc.collect()
         gc.freeze()  # what exists now (models, modules) is never scanned again: shorter collection pauses
+        sys.setswitchinterval(0.0002)  # the receiver must not wait 5 ms for the sender's thread (as the gateway)
         for target, name in ((self._recv_loop, "fri-mock-recv"), (self._send_loop, "fri-mock-send")):
             thread = threading.Thread(target=target, name=name, daemon=True)
             self._threads.append(thread)

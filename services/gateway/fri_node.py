@@ -7,11 +7,15 @@ controller's commands arrive on zenoh's thread and only replace the newest comma
 Arrival times are the kernel's receive timestamps (SO_TIMESTAMPNS), so the reply latency in
 ``RobotState.fri.reply_latency_us`` includes waking this thread.
 
-Composed with the controller (``answer``), the command is computed inside the reply path: each accepted
-monitoring message becomes a robot state, ``answer`` turns that state into the controller's command, and the
-reply carries it, so every reply answers the very state it replies to; the state is published after the
-reply, as always. The safety rules do not change (start guard, stale timeout, holds, ramp, clamp): the
-command just arrives with no age. ``robot/command`` from the bus is then not taken (one controller).
+Composed with the controller (``reply_path``), the command is computed inside the reply path: each accepted
+monitoring message becomes a robot state, ``reply_path.answer`` turns that state into the controller's command,
+and the reply carries it, so every reply answers the very state it replies to. The safety rules do not change
+(start guard, stale timeout, holds, ramp, clamp): the command just arrives with no age. ``robot/command`` from
+the bus is then not taken (one controller). Composed, the bus never blocks (the composed layout's zenoh side is
+an outbox), so after the reply the socket thread itself publishes the state, which runs the other cores
+(trajectory, FT estimator) on it, then ``reply_path.release`` publishes what the controller put meanwhile:
+the whole cycle on one thread, in the time until the next datagram, with no other thread of this process
+competing with the next reply for the interpreter.
 
 Inputs: ``robot/command`` (the controller), ``gateway/resume`` (put, or a confirming get that answers
 ``{"accepted": ..., "message": ...}`` or an error). Outputs: ``robot/state``, ``events``; gets on
@@ -25,32 +29,36 @@ import gc
 import os
 import select
 import socket
-import struct
 import sys
 import threading
 import time
-from collections.abc import Callable
+from typing import Protocol
 
 from common.bus import Bus, serve_input
 from common.codec import InvalidMessage, decode, encode
 from common.config import StackConfig
 from common.events import EventSink
+from common.fri import stamps
 from common.keys import Keys
 from common.messages import FriResume, JointTorqueCommand, RobotState
 from services.gateway.fri_core import SOURCE, FriGatewayCore, PinocchioKinematics
 
-_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
-_ANCILLARY = socket.CMSG_SPACE(16)
 
+class ReplyPath(Protocol):
+    """The controller inside the reply path."""
 
-Answer = Callable[[RobotState], "JointTorqueCommand | None"]
-"""A state in, the controller's command for it out (None: no command for this state)."""
+    def answer(self, state: RobotState) -> JointTorqueCommand | None:
+        """The controller's command for ``state`` (None: no command for this state); what the controller puts on
+        the bus meanwhile is held until ``release``."""
+
+    def release(self) -> None:
+        """Publish what the controller put during the last ``answer`` (called after the reply and the state)."""
 
 
 class FriGatewayNode:
-    def __init__(self, bus: Bus, config: StackConfig, *, answer: Answer | None = None) -> None:
+    def __init__(self, bus: Bus, config: StackConfig, *, reply_path: ReplyPath | None = None) -> None:
         self.config = config
-        self.answer = answer
+        self.reply_path = reply_path
         self.cfg = config.fri
         self.keys = Keys(config.ns, config.robot)
         self.core = FriGatewayCore(config.fri, PinocchioKinematics(config.tool))
@@ -60,11 +68,7 @@ class FriGatewayNode:
         self._thread: threading.Thread | None = None
         self._allowed = self._resolve(self.cfg.controller_address) if self.cfg.controller_address else None
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
-            self._kernel_stamps = True
-        except OSError:
-            self._kernel_stamps = False
+        self._kernel_stamps = stamps.enable(self.sock)
         try:
             self.sock.bind((self.cfg.bind_address, self.cfg.port))
         except OSError as exc:
@@ -80,7 +84,7 @@ class FriGatewayNode:
         self._out_dropped = 0
         self._publisher: threading.Thread | None = None
         self._put_state = bus.publisher(self.keys.state, control=True)
-        if answer is None:
+        if reply_path is None:
             bus.subscribe(self.keys.command, self._on_command)
         serve_input(bus, self.keys.gateway_resume, self._resume)
         bus.queryable(self.keys.key("gateway", "config"), lambda k, p: encode(self.cfg))
@@ -129,8 +133,8 @@ class FriGatewayNode:
         end = time.perf_counter_ns() + spin_ns
         while True:
             try:
-                data, anc, _, addr = self.sock.recvmsg(4096, _ANCILLARY)
-                return data, addr, self._stamp(anc)
+                data, anc, _, addr = self.sock.recvmsg(4096, stamps.ANCILLARY_BYTES)
+                return data, addr, stamps.arrival_ns(anc)
             except (BlockingIOError, InterruptedError):
                 pass
             if spin_ns and time.perf_counter_ns() < end:
@@ -144,22 +148,15 @@ class FriGatewayNode:
         dropped = 0
         while True:
             try:
-                data, anc, _, addr = self.sock.recvmsg(4096, _ANCILLARY)
+                data, anc, _, addr = self.sock.recvmsg(4096, stamps.ANCILLARY_BYTES)
             except (BlockingIOError, InterruptedError):
                 return got, dropped
             if addr == got[1]:
                 dropped += 1
-                got = (data, addr, self._stamp(anc))
+                got = (data, addr, stamps.arrival_ns(anc))
             else:
-                self._pending = (data, addr, self._stamp(anc))  # another sender: handled next
+                self._pending = (data, addr, stamps.arrival_ns(anc))  # another sender: handled next
                 return got, dropped
-
-    def _stamp(self, ancillary) -> int:
-        for level, kind, raw in ancillary:
-            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(raw) >= 16:
-                sec, nsec = struct.unpack("qq", raw[:16])
-                return sec * 1_000_000_000 + nsec
-        return time.time_ns()
 
     def _loop(self) -> None:
         if self.cfg.thread_priority:
@@ -204,7 +201,7 @@ class FriGatewayNode:
             self._hand_over(None, events)
             return
         with self._lock:
-            reply = self._answer(data, now, dropped) if self.answer is not None else core.on_datagram(data, now, dropped)
+            reply = self._answer(data, now, dropped) if self.reply_path is not None else core.on_datagram(data, now, dropped)
             if reply is not None:
                 try:
                     self.sock.sendto(reply, addr)
@@ -214,6 +211,8 @@ class FriGatewayNode:
             state = core.state() if core.accepted else None
             events = core.drain_events()
         self._hand_over(state, events)
+        if self.reply_path is not None:
+            self._release()
 
     def _answer(self, data: bytes, now_ns: int, dropped: int) -> bytes | None:
         """The reply path with the controller in it: take the message, compute the command from its state,
@@ -224,7 +223,7 @@ class FriGatewayNode:
         state = core.state()
         if state is not None:
             try:
-                command = self.answer(state)
+                command = self.reply_path.answer(state)
             except Exception as exc:  # noqa: BLE001 - no command for this state: the stale rule holds the arm
                 command = None
                 core._emit("error", "fri_controller_failed", f"the controller failed on step {state.seq}: "
@@ -233,10 +232,33 @@ class FriGatewayNode:
                 core.submit_command(command, self.keys.command)
         return core.reply(now_ns)
 
+    def _release(self) -> None:
+        try:
+            self.reply_path.release()
+        except Exception as exc:  # noqa: BLE001 - a core failing on the controller's outputs must not end the loop
+            if not self._stop.is_set():
+                self.events.emit("error", "fri_internal_error", f"publishing the controller's outputs failed: "
+                                 f"{type(exc).__name__}: {exc}")
+
+    def _publish(self, state, events) -> None:
+        """Publish a state and events on this thread (composed: a bus that never blocks)."""
+        try:
+            if state is not None:
+                self._put_state(encode(state))
+            for event in events:
+                self.events.publish(event)
+        except Exception as exc:  # noqa: BLE001 - a closing bus at shutdown, or a core failing on the state
+            if not self._stop.is_set():
+                print(f"gateway: cannot publish: {type(exc).__name__}: {exc}", flush=True)
+
     def _hand_over(self, state, events) -> None:
-        """To the publisher thread: a congested bus (publishers block rather than drop) must never hold up the
-        next reply. Beyond 500 waiting states the oldest go, counted in an event."""
+        """Split layout: to the publisher thread, since a congested bus (publishers block rather than drop) must
+        never hold up the next reply; beyond 500 waiting states the oldest go, counted in an event. Composed:
+        published here (that bus never blocks)."""
         if state is None and not events:
+            return
+        if self.reply_path is not None:
+            self._publish(state, events)
             return
         self._outbox.append((state, events))
         if len(self._outbox) > 500:
@@ -273,8 +295,9 @@ class FriGatewayNode:
         # A thread that holds the GIL keeps it for up to the switch interval (5 ms by default) while the UDP thread
         # waits with a datagram in hand: ask for a hand-over after 0.2 ms instead.
         sys.setswitchinterval(0.0002)
-        self._publisher = threading.Thread(target=self._publish_loop, name="fri-gateway-publish", daemon=True)
-        self._publisher.start()
+        if self.reply_path is None:  # composed, the socket thread publishes itself
+            self._publisher = threading.Thread(target=self._publish_loop, name="fri-gateway-publish", daemon=True)
+            self._publisher.start()
         self._thread = threading.Thread(target=self._loop, name="fri-gateway", daemon=True)
         self._thread.start()
 
