@@ -263,3 +263,31 @@ def test_a_2_7_session_runs_framed_both_ways_and_a_version_mismatch_is_refused_o
     mixed.step(200)
     assert mixed.gw.rejected == 200 and mixed.mock.session == wire.MONITORING_WAIT
     assert "frame says the message is" in mixed.first("gateway", "fri_rejected").message
+
+
+def test_a_reply_is_timed_by_its_kernel_arrival_not_by_when_the_emulator_got_round_to_it():
+    import socket
+    import time
+
+    from common.bus import LocalBus
+    from services.fri_mock.node import FriMockNode
+
+    loop = _active_mock()
+    cfg = config(fri_mock={"bind_address": "127.0.0.1", "bind_port": 0})
+    node = FriMockNode(LocalBus(), cfg)
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        assert node._kernel_stamps
+        node.core = loop.mock
+        loop.mock.mark_sent(time.perf_counter_ns())
+        client.sendto(_reply(loop), node.sock.getsockname())
+        time.sleep(0.03)  # the emulator busy elsewhere for 30 ms (15 periods) before it reads the socket
+        with node._lock:
+            node._take_replies()
+        reply = loop.mock._reply
+        # Loopback delivers in well under a millisecond; stamped on reading, the latency would be over 30 ms.
+        assert reply is not None and reply.outcome == "on_time", reply
+        assert reply.latency_ns < 0.5 * loop.mock.period_ns
+    finally:
+        client.close()
+        node.sock.close()

@@ -17,7 +17,7 @@ import numpy as np
 
 from common.config import WORKING_POSE_RAD, ToolConfig
 from services.experiments import plots
-from services.experiments.recording import SessionData
+from services.experiments.recording import SessionData, at_seq
 from services.experiments.scenario import Script, session_config, start_q, tcp_pose
 from services.experiments.spec import Check, Experiment, Options, Session, Summary
 
@@ -31,6 +31,8 @@ PEG_TOOL = {"tcp_offset_m": [0.0, 0.0, 0.15], "mass_kg": 0.2}
 SCENES = {"peg": 0.3, "peg_rough": 0.8}
 SEEDS = 20
 THESIS_CONTACT_S, THESIS_INSERTED_S = 2.0, 18.0
+SEARCH_FROM_S = 1.5
+"""The spiral starts at 1 s; its first half second is the start-up."""
 
 
 def _offsets(seed: int, count: int) -> np.ndarray:
@@ -73,9 +75,23 @@ def analyse(data: SessionData) -> dict[str, Any]:
     return {"scene": data.config.gateway.scene, "friction_contact": SCENES.get(data.config.gateway.scene),
             "joint_friction": data.config.gateway.joint_friction.enabled,
             "start_offset_m": float(np.linalg.norm(xy0 - np.asarray(HOLE_XY_M))),
+            **_search(data, ts, inserted[0] if len(inserted) else len(ts)),
             "contact_s": float(ts[contact[0]]) if len(contact) else None,
             "inserted_s": float(ts[inserted[0]]) if len(inserted) else None, "inserted": bool(len(inserted)),
             "depth_final_m": float(BOX_TOP_Z_M - z[-1])}
+
+
+def _search(data: SessionData, ts: np.ndarray, end: int) -> dict[str, float | None]:
+    """How the peg followed the spiral while it searched (from the overlay's start to insertion): its median xy
+    distance from the reference (the lag contact friction holds it back by) and how far from its start it got."""
+    window = np.flatnonzero((ts >= SEARCH_FROM_S) & (np.arange(len(ts)) < end))
+    if not len(window) or not len(data.status["seq"]):
+        return {"search_lag_m": None, "search_reach_m": None}
+    seqs = data.state["seq"][window]
+    p_ref = data.status["p_ref"][at_seq(data.status, seqs)]
+    p = data.state["p"][window]
+    return {"search_lag_m": float(np.median(np.linalg.norm(p[:, :2] - p_ref[:, :2], axis=1))),
+            "search_reach_m": float(np.max(np.linalg.norm(p[:, :2] - p[0, :2], axis=1)))}
 
 
 def summarise(datas: list[SessionData], ms: list[dict[str, Any]]) -> Summary:
