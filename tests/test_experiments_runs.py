@@ -119,6 +119,30 @@ def test_peg_is_inserted_after_contact_and_a_spiral_search(root):
     assert s["inserted"] and 0.0 < s["contact_s"] < 1.0 < s["inserted_s"]  # the search started at 1 s
     assert s["depth_final_m"] >= 0.015 and 0.0 < s["start_offset_m"] <= 0.01
     assert doc["metrics"]["peg"]["success_rate"] == 1.0
+    assert 0.0 < s["search_lag_m"] < 0.3 * 5.0 / 300.0 + 0.002  # under the friction lag mu F / K, plus the dynamics
+
+
+def test_peg_summary_judges_the_thesis_friction_and_the_remedy_and_explains_the_rough_box():
+    from services.experiments import peg
+
+    def row(group, scene, stiffness, offset_mm, inserted):
+        return {"group": group, "scene": scene, "stiffness_xy_n_m": stiffness, "friction_contact": peg.SCENES[scene],
+                "start_offset_m": offset_mm * 1e-3, "inserted": inserted, "inserted_s": 5.0 if inserted else None,
+                "contact_s": 0.4, "search_lag_m": 0.009 if scene == "peg_rough" else 0.003, "search_reach_m": 0.0086}
+
+    ms = ([row("peg", "peg", 300.0, 5.0, True)] * 20 + [row("peg_rough", "peg_rough", 300.0, 3.0, True)] * 12
+          + [row("peg_rough", "peg_rough", 300.0, 9.5, False)] * 8 + [row("peg_rough_k1000", "peg_rough", 1000.0, 9.5, True)] * 19
+          + [row("peg_rough_k1000", "peg_rough", 1000.0, 9.9, False)])
+    summary = peg.summarise([], ms)
+    verdicts = {c.metric: c.passed for c in summary.checks if c.metric.startswith("inserted")}
+    assert verdicts == {"inserted, contact friction 0.3, 300 N/m": True, "inserted, contact friction 0.8, 300 N/m": None,
+                        "inserted, contact friction 0.8, 1000 N/m": True}
+    rough = summary.metrics["peg_rough"]
+    assert rough["success_rate"] == 0.6 and rough["friction_lag_m"] == pytest.approx(0.8 * 5.0 / 300.0)
+    assert rough["outer_ring_reach_m"] == pytest.approx((0.015 ** 2 - (0.8 * 5.0 / 300.0) ** 2) ** 0.5)
+    assert any("60 %" in n and "9.5 mm from the start" in n for n in summary.notes), summary.notes
+    ms[-2] = row("peg_rough_k1000", "peg_rough", 1000.0, 9.9, False)  # 18 of 20 with the remedy: not enough
+    assert not next(c for c in peg.summarise([], ms).checks if c.metric.endswith("1000 N/m")).passed
 
 
 def test_delay_shrinks_or_keeps_the_stable_stiffness(root):
