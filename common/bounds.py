@@ -37,6 +37,9 @@ CONTROLLER_BOUNDS: dict[str, Bound] = {
     "joint_limit_zone_rad": Bound(0.01, 1.0, "rad"),
     "joint_limit_torque_fraction": Bound(0.0, 1.0, ""),
     "joint_limit_damping_factor": Bound(0.0, 2.0, ""),
+    "joint_speed_start_fraction": Bound(0.05, 0.95, ""),
+    "joint_speed_full_fraction": Bound(0.1, 1.0, ""),
+    "joint_speed_brake_s": Bound(0.002, 1.0, "s"),
     "saturation_event_s": Bound(0.0, 60.0, "s"),
 }
 

@@ -255,6 +255,14 @@ class ControllerParams(Section, kw_only=True):
     """Share of each joint's torque limit the barrier reaches at the limit (quadratic from the zone's edge)."""
     joint_limit_damping_factor: float = 1.0
     """1: critically damped against the barrier's stiffness and the joint's inertia."""
+    joint_speed_braking: bool = True
+    """A viscous joint torque as a joint nears its maximum velocity (``services/controller/joint_speed.py``): zero
+    below ``joint_speed_start_fraction`` of vmax, full strength from ``joint_speed_full_fraction``, so the arm stays
+    under the FRI gateway's speed guard (0.8 vmax) also where the Cartesian damping cannot see the motion."""
+    joint_speed_start_fraction: float = 0.5
+    joint_speed_full_fraction: float = 0.7
+    joint_speed_brake_s: float = 0.02
+    """At full strength a joint's speed decays with this time constant against its own inertia [s]."""
     saturation_event_s: float = 0.5
     """Error clamp, a joint at its limit or the torque limit engaged for this long [s] sends ``controller_saturated``."""
 
@@ -266,6 +274,9 @@ class ControllerParams(Section, kw_only=True):
                 setattr(self, name, saturate(name, getattr(self, name), bound, warnings))
             except OutOfBounds as exc:
                 raise ValueError(str(exc)) from None
+        if self.joint_speed_full_fraction <= self.joint_speed_start_fraction:
+            raise ValueError(f"joint_speed_full_fraction = {self.joint_speed_full_fraction:g} must be above "
+                             f"joint_speed_start_fraction = {self.joint_speed_start_fraction:g}")
         if self.nullspace_target_rad is not None:
             for i, (q, limit) in enumerate(zip(self.nullspace_target_rad, POSITION_LIMIT_RAD, strict=True)):
                 if abs(q) > limit:

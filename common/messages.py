@@ -128,6 +128,10 @@ class ControllerConfig(Message, kw_only=True):
     joint_limit_zone_rad: float | None = None
     joint_limit_torque_fraction: float | None = None
     joint_limit_damping_factor: float | None = None
+    joint_speed_braking: bool | None = None
+    joint_speed_start_fraction: float | None = None
+    joint_speed_full_fraction: float | None = None
+    joint_speed_brake_s: float | None = None
     saturation_event_s: float | None = None
 
 

@@ -43,6 +43,7 @@ from common.robot_model import POSITION_LIMIT_RAD, TORQUE_LIMIT_NM
 from services.controller.fast_law import FastImpedanceLaw
 from services.controller.filters import LowPass, PoseLowPass
 from services.controller.joint_limits import BarrierGains, JointLimitBarrier
+from services.controller.joint_speed import BrakeGains, JointSpeedBrake
 from services.controller.law import Gains
 from services.controller.safety import TorqueGuard
 from services.controller.saturation import SaturationWatch, saturation_causes
@@ -148,6 +149,7 @@ class ImpedanceController:
         self._ref_filter = PoseLowPass(np.zeros(3), np.array([1.0, 0, 0, 0]))
         self._nullspace_filter = LowPass(np.zeros(self.law.nv))
         self.joint_limits = JointLimitBarrier(pin_model)
+        self.joint_speed = JointSpeedBrake(self.joint_limits.joint_inertia)
         self.saturation = SaturationWatch(SOURCE)
         self._retarget()
 
@@ -192,6 +194,7 @@ class ImpedanceController:
         match message:
             case ControllerConfig():
                 message = validate_config(message, warnings)
+                self._check_speed_fractions(message)
             case PoseReference():
                 message = validate_reference(message, warnings)
             case WrenchCommand():
@@ -200,6 +203,21 @@ class ImpedanceController:
                 raise Rejected(f"unsupported input type {type(message).__name__}")
         self._pending.append(message)
         return warnings
+
+    def _check_speed_fractions(self, update: ControllerConfig) -> None:
+        """Braking must reach full strength above where it starts, with the fields this update leaves as they will
+        be when it applies (in force, or queued before it)."""
+        start, full = update.joint_speed_start_fraction, update.joint_speed_full_fraction
+        if start is None and full is None:
+            return
+        for message in reversed(self._pending):
+            if isinstance(message, ControllerConfig):
+                start = message.joint_speed_start_fraction if start is None else start
+                full = message.joint_speed_full_fraction if full is None else full
+        start = self.params.joint_speed_start_fraction if start is None else start
+        full = self.params.joint_speed_full_fraction if full is None else full
+        if full <= start:
+            raise Rejected(f"joint_speed_full_fraction = {full:g} must be above joint_speed_start_fraction = {start:g}")
 
     def effective_config(self) -> ControllerConfig:
         """The settings in force (targets; the filtered values are in the status)."""
@@ -311,6 +329,10 @@ class ImpedanceController:
                                      p.joint_limit_damping_factor) if p.joint_limit_avoidance else None
         barrier = self.joint_limits(q, dq, barrier_gains)
         tau_law = out.tau_nm + barrier.tau_nm if barrier.active else out.tau_nm
+        brake = self.joint_speed(q, dq, BrakeGains(p.joint_speed_start_fraction, p.joint_speed_full_fraction,
+                                                    p.joint_speed_brake_s) if p.joint_speed_braking else None)
+        if brake.active:
+            tau_law = tau_law + brake.tau_nm
         # One sample's rate budget: after an outage the measured dt is long, but the new torque applies at once.
         rate_dt = min(dt, state.sample_time_s) if state.sample_time_s > 0.0 else dt
         guarded = self.guard.apply(tau_law, p.torque_rate_limit_nm_s, rate_dt, out.tau_gravity_nm)

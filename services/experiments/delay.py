@@ -129,4 +129,5 @@ DELAY = Experiment("delay", "Command delay against the largest stable stiffness"
                    " ".join(__doc__.split()), sessions, analyse, summarise, plot,
                    needs_lockstep="it finds the stable stiffness for exact delays of k steps added by the lockstep sim "
                                   "gateway; a running clock adds late and missed cycles of its own, so a stability "
-                                  "boundary would be put on the wrong delay (run it with --mode lockstep --robot sim)")
+                                  "boundary would be put on the wrong delay (run it with --mode lockstep --robot sim)",
+                   speed_unjudged="the sessions beyond the stability boundary are meant to go unstable")

@@ -22,9 +22,11 @@ from typing import Any
 import msgspec
 import numpy as np
 
+from common.config import FriConfig
+from common.robot_limits import VELOCITY_LIMIT_RAD_S
 from services.experiments.recording import SessionData, load_session
 from services.experiments.report import metrics_document, write_index, write_report
-from services.experiments.spec import Experiment, ExperimentError, Options, Summary
+from services.experiments.spec import Check, Experiment, ExperimentError, Options, Summary
 
 Progress = Callable[[int, int, str], None]
 
@@ -86,10 +88,38 @@ def clock_summary(data: SessionData) -> dict[str, Any]:
             "cycles_late": delta("cycles_late"), "cycles_missed": delta("cycles_missed")}
 
 
+def joint_speed(data: SessionData) -> dict[str, Any]:
+    """The fastest any joint moved in the session, as a share of its maximum velocity, and which joint."""
+    if not len(data.state["seq"]):
+        return {"max_share_of_vmax": 0.0, "joint": None, "at_s": None}
+    share = np.abs(data.state["dq"]) / VELOCITY_LIMIT_RAD_S
+    step, joint = np.unravel_index(int(np.argmax(share)), share.shape)
+    return {"max_share_of_vmax": float(share[step, joint]), "joint": int(joint) + 1,
+            "at_s": float(data.t(data.state["seq"][step : step + 1])[0])}
+
+
+def _speed_check(experiment: Experiment, per_session: list[dict[str, Any]]) -> Check:
+    """Every experiment's joints against the speed at which the FRI gateway holds the arm: a scenario that passes in
+    simulation beyond it would be stopped on the robot."""
+    guard = FriConfig().velocity_limit_fraction
+    worst = max(per_session, key=lambda m: m["joint_speed"]["max_share_of_vmax"])
+    w = worst["joint_speed"]
+    ours = (f"{w['max_share_of_vmax']:.2f} x vmax, joint {w['joint']} at {w['at_s']:.2f} s ({worst['label']})"
+            if w["joint"] is not None else "no states")
+    judged = not experiment.speed_unjudged
+    return Check("fastest joint (share of its maximum velocity)", ours,
+                 "within the arm's limits" if judged else experiment.speed_unjudged,
+                 f"< {guard:g} (the FRI gateway's guard)" if judged else "reported",
+                 w["max_share_of_vmax"] < guard if judged else None)
+
+
 def analyse_files(experiment: Experiment, datas: list[SessionData]) -> tuple[list[dict[str, Any]], Summary]:
     per_session = [{"session_id": d.session_id, "label": d.label, "digest": command_digest(d),
-                    "clock": clock_summary(d), **experiment.analyse(d)} for d in datas]
-    return per_session, experiment.summarise(datas, per_session)
+                    "clock": clock_summary(d), "joint_speed": joint_speed(d), **experiment.analyse(d)} for d in datas]
+    summary = experiment.summarise(datas, per_session)
+    if per_session:
+        summary.checks.append(_speed_check(experiment, per_session))
+    return per_session, summary
 
 
 def _clock_lines(per_session: list[dict[str, Any]], mode: str, robot: str) -> list[str]:

@@ -28,6 +28,13 @@ OUT_M = [-0.15, 0.0, -0.15]
 K_START_N_M = 500.0
 SIGMA_SINGULAR = 0.03
 """Below this smallest singular value of the 6x7 Jacobian [m or rad per rad] the arm counts as singular."""
+EXIT_SPEED_M_S = 0.02
+"""The way out, slow: leaving a straight elbow takes joint speeds of about the TCP's divided by the smallest singular
+value. At the trajectory generator's default 0.2 m/s the elbow snapped out at 4-9 times the joints' maximum (sim),
+beyond what the controller's joint-speed braking can hold within the torque limits; at 0.02 m/s the fastest joint
+reaches 0.51 of its maximum, under the FRI gateway's 0.8 guard."""
+EXIT_S = 12.0
+"""From the exit goal to the end of the session: its 0.21 m at EXIT_SPEED_M_S, and a second to settle."""
 
 
 def sessions(options: Options) -> list[Session]:
@@ -41,11 +48,11 @@ def sessions(options: Options) -> list[Session]:
               stiffness_translational_n_m=[4 * K_START_N_M] * 3)
     # Out along a short straight line (back and down): valid on either side of the straight elbow, where the arm may
     # have crossed on its way in.
-    script.at(t_change + 1.0, "trajectory/goal", goal_id="out", frame="relative_base",
+    script.at(t_change + 1.0, "trajectory/goal", goal_id="out", frame="relative_base", v_max_m_s=EXIT_SPEED_M_S,
               pose={"position_m": OUT_M, "quat_wxyz": [1.0, 0.0, 0.0, 0.0]})
     config = session_config(gateway={"scene": "empty"},
                             controller={"stiffness_translational_n_m": [K_START_N_M] * 3, "stiffness_nullspace_nm_rad": 0.0})
-    return [Session("elbow-straight", config, int((t_change + (3.5 if options.short else 5.0)) * 1000), script.build())]
+    return [Session("elbow-straight", config, int((t_change + 1.0 + EXIT_S) * 1000), script.build())]
 
 
 def direction_reversals(x: np.ndarray, hysteresis: float = 1e-3) -> int:

@@ -78,3 +78,6 @@ class Experiment:
     """Why the experiment means nothing on a running clock (realtime, or the robot through FRI); empty: it can run there."""
     needs_sim: str = ""
     """Why it cannot run through fri-mock (and so on the robot); empty: it can."""
+    speed_unjudged: str = ""
+    """Why the joints may exceed the FRI gateway's speed guard here (sessions meant to go unstable); empty: every
+    session must stay under it, as it must on the robot."""
