@@ -6,7 +6,8 @@ recoverable and the restarted recorder continues the session in its next part. R
 through the router, at 250 Hz): the gateway holds while the router is gone, the recorder marks the gap with
 ``recording_gap`` and loses nothing after it, and control resumes without a torque step beyond the rate limit.
 Two hosts (network namespaces made and removed here, skipped where that is not permitted): the link down for
-2 s leaves the robot host's loop running; over 10 % loss and 20 ms delay too (skipped without tc netem).
+2 s leaves the robot host's loop running; over 10 % loss and 20 ms delay too (tc netem, or where the kernel has no
+sch_netem, iptables' statistic match for the loss and a delaying relay, tests/netrelay.py, for the delay).
 """
 
 from __future__ import annotations
@@ -157,12 +158,30 @@ class TwoHosts(Processes):
                 pass
 
 
+def _dropped_by_loss_rule(hosts: TwoHosts, links) -> int:
+    """Packets the 10 % loss rules dropped on both ends of the link so far."""
+    import subprocess
+
+    total = 0
+    for ns, _ in links:
+        out = subprocess.run(["ip", "netns", "exec", ns, "iptables", "-L", "OUTPUT", "-v", "-x", "-n"],
+                             capture_output=True, text=True, timeout=30).stdout
+        total += sum(int(line.split()[0]) for line in out.splitlines() if "statistic" in line and "DROP" in line)
+    return total
+
+
 def _operator_status(hosts: TwoHosts, endpoint: str) -> dict | None:
     out = hosts.run(hosts.operator, "services.impctl", "--endpoint", endpoint, "--json", "status", timeout=60)
     return json.loads(out.stdout) if out.returncode == 0 else None
 
 
 NETEM = ("netem", "loss", "10%", "delay", "20ms")
+_DELAY_S = 0.02
+
+
+def _loss_rule(action: str, dev: str) -> tuple[str, ...]:
+    """iptables arguments that drop 10 % of what leaves ``dev`` at random (``-A`` adds the rule, ``-D`` removes it)."""
+    return (action, "OUTPUT", "-o", dev, "-m", "statistic", "--mode", "random", "--probability", "0.1", "-j", "DROP")
 
 
 def _two_hosts(tmp_path, lossy: bool) -> dict:
@@ -182,25 +201,43 @@ def _two_hosts(tmp_path, lossy: bool) -> dict:
         hosts.stop()
         pytest.skip(f"network namespaces cannot be made here (needs root or CAP_NET_ADMIN and iproute2): {exc}")
     links = ((hosts.robot, hosts.veth_robot), (hosts.operator, hosts.veth_operator))
+    impairment = None
     if lossy:
+        impairment = "netem"
         try:
             hosts.ip("netns", "exec", hosts.robot, "tc", "qdisc", "add", "dev", hosts.veth_robot, "root", *NETEM)
             hosts.ip("netns", "exec", hosts.robot, "tc", "qdisc", "del", "dev", hosts.veth_robot, "root")
-        except OSError as exc:
-            hosts.stop()
-            pytest.skip(f"tc netem is not available here (the kernel's sch_netem module): {exc}")
+        except OSError as netem_missing:
+            # Without sch_netem: the loss from iptables' statistic match on each end of the link, the delay from a
+            # relay the operator's router connects through (tests/netrelay.py).
+            impairment = "iptables+relay"
+            try:
+                for ns, dev in links:
+                    hosts.ip("netns", "exec", ns, "iptables", *_loss_rule("-A", dev))
+                    hosts.ip("netns", "exec", ns, "iptables", *_loss_rule("-D", dev))
+            except OSError as exc:
+                hosts.stop()
+                pytest.skip(f"neither tc netem ({netem_missing}) nor iptables' statistic match ({exc}) is available here")
     port = free_port()
     local = f"tcp/127.0.0.1:{port}"
+    upstream = f"tcp/{hosts.robot_ip}:{port}"
+    delay_file = tmp_path / "relay_delay_s"
     (tmp_path / "robot.toml").write_text(f'[bus]\nendpoint = "{local}"\n[gateway]\nlockstep_participants = []\n')
     (tmp_path / "operator.toml").write_text(f'[bus]\nendpoint = "{local}"\nmode = "client"\n')
     rec = tmp_path / "rec"
     events: dict[str, float] = {}
-    status = lossy_status = None
+    status = lossy_status = dropped = None
     try:
         hosts.start("router-robot", hosts.robot, "services.router", "--listen", local,
                     "--listen", f"tcp/{hosts.robot_ip}:{port}")
-        hosts.start("router-operator", hosts.operator, "services.router", "--listen", local,
-                    "--connect", f"tcp/{hosts.robot_ip}:{port}")
+        if impairment == "iptables+relay":
+            relay_port = free_port()
+            delay_file.write_text("0")
+            hosts.start("relay", hosts.operator, "tests.netrelay", f"127.0.0.1:{relay_port}", f"{hosts.robot_ip}:{port}",
+                        str(delay_file))
+            upstream = f"tcp/127.0.0.1:{relay_port}"
+            time.sleep(0.5)
+        hosts.start("router-operator", hosts.operator, "services.router", "--listen", local, "--connect", upstream)
         time.sleep(1.0)
         hosts.start("gateway", hosts.robot, "services.gateway", "--config", str(tmp_path / "robot.toml"))
         hosts.start("controller", hosts.robot, "services.controller", "--config", str(tmp_path / "robot.toml"))
@@ -218,13 +255,23 @@ def _two_hosts(tmp_path, lossy: bool) -> dict:
             raise AssertionError(f"the stack did not come up across the two hosts: {status}\n{hosts.log('gateway')}")
         time.sleep(3.0)
         events["start"] = time.time()
-        if lossy:
+        if impairment == "netem":
             for ns, dev in links:
                 hosts.ip("netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", *NETEM)
             time.sleep(8.0)
             lossy_status = _operator_status(hosts, local)
             for ns, dev in links:
                 hosts.ip("netns", "exec", ns, "tc", "qdisc", "del", "dev", dev, "root")
+        elif impairment == "iptables+relay":
+            for ns, dev in links:
+                hosts.ip("netns", "exec", ns, "iptables", *_loss_rule("-A", dev))
+            delay_file.write_text(str(_DELAY_S))
+            time.sleep(8.0)
+            lossy_status = _operator_status(hosts, local)
+            dropped = _dropped_by_loss_rule(hosts, links)
+            delay_file.write_text("0")
+            for ns, dev in links:
+                hosts.ip("netns", "exec", ns, "iptables", *_loss_rule("-D", dev))
         else:
             hosts.ip("-n", hosts.robot, "link", "set", hosts.veth_robot, "down")
             time.sleep(2.0)
@@ -250,7 +297,8 @@ def _two_hosts(tmp_path, lossy: bool) -> dict:
                 states.append((message.log_time / 1e9, json.loads(message.data)["seq"]))
     states.sort()
     robot = [tuple(json.loads(line)) for line in (tmp_path / "robot_steps.jsonl").read_text().splitlines() if line]
-    return {"states": states, "robot_steps": robot, "events": events, "recording": recording, "lossy_status": lossy_status}
+    return {"states": states, "robot_steps": robot, "events": events, "recording": recording, "lossy_status": lossy_status,
+            "impairment": impairment, "dropped_packets": dropped}
 
 
 def _watch(endpoint: str, out: str) -> None:
@@ -310,7 +358,10 @@ def test_two_hosts_lossy_link(tmp_path):
     assert during > 0.5 * before, (during, before)
     assert recorded > 0.0
     assert r["lossy_status"] is not None and r["lossy_status"]["services"]["gateway"]["alive"], r["lossy_status"]
-    print(f"two hosts, 10 % loss and 20 ms: lockstep {before:.0f} steps/s before, {during:.0f} during; the operator "
+    if r["impairment"] == "iptables+relay":
+        assert r["dropped_packets"] > 0, r["dropped_packets"]  # the link really lost packets
+    print(f"two hosts, 10 % loss and 20 ms ({r['impairment']}, {r['dropped_packets']} packets dropped): lockstep "
+          f"{before:.0f} steps/s before, {during:.0f} during; the operator "
           f"recorded {recorded:.0f} states/s; {r['recording']['parts'][0]['state_jumps']} gap(s) recorded")
 
 
