@@ -50,7 +50,7 @@ def _proc_sample(pid: int) -> tuple[int, int] | None:
 
 
 def _growth(samples: list[tuple[float, int, int]], warm_s: float) -> dict:
-    """Memory and fd change from just after the warm-up to the end (each end the median of three samples)."""
+    """Memory and fd change from just after the warm-up to the end (each end a median, see below)."""
     after = [s for s in samples if s[0] >= warm_s]
     if len(after) < 6:
         return {"rss_kb_start": None, "rss_kb_end": None, "rss_growth": None, "fds_start": None, "fds_end": None}
@@ -58,7 +58,10 @@ def _growth(samples: list[tuple[float, int, int]], warm_s: float) -> dict:
     def median(values: list[int]) -> int:
         return sorted(values)[len(values) // 2]
 
-    rss0, rss1 = median([s[1] for s in after[:3]]), median([s[1] for s in after[-3:]])
+    # Each end is the median over a tenth of the samples (at least three): the recorder's size swings with its
+    # queue between hand-backs of freed memory, and a growth figure must not depend on where in a swing it is read.
+    n = max(3, len(after) // 10)
+    rss0, rss1 = median([s[1] for s in after[:n]]), median([s[1] for s in after[-n:]])
     # Resident memory at each tenth of the run after the warm-up: a growth that levels off (a high-water mark of
     # queues and allocator pools) reads differently from one that keeps climbing (a leak).
     series = [after[min(len(after) - 1, i * (len(after) - 1) // 10)][1] for i in range(11)]
