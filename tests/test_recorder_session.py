@@ -35,7 +35,9 @@ from services.impctl import cli
 from services.playback.source import check_mcap, open_recording
 from tests.procs import ROOT, Stack
 
-pytestmark = pytest.mark.slow
+# The module's session (30 000 lockstep steps, eight processes) takes about 2 min on an idle 2-core machine and
+# more than 5 min on a loaded one: its fixture is timed with the first test.
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 STEPS = 30_000
 KILL_AT = 12_000
@@ -123,10 +125,10 @@ def live(tmp_path_factory):
         seqs = Seqs(bus)
         t0 = time.monotonic()
         stack.start("gateway")
-        _wait(lambda: seqs.last >= KILL_AT, 120, f"step {KILL_AT}")
+        _wait(lambda: seqs.last >= KILL_AT, 300, f"step {KILL_AT}")
         killed.send_signal(signal.SIGKILL)
         killed.wait(10)
-        _wait(lambda: seqs.last >= STEPS, 180, f"step {STEPS}")
+        _wait(lambda: seqs.last >= STEPS, 480, f"step {STEPS}")
         out["wall_s"] = time.monotonic() - t0
         stack.kill("gateway", signal.SIGINT)
         time.sleep(1.0)  # the last answers reach the recorder

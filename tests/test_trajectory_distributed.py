@@ -81,8 +81,12 @@ def test_trajectory_process_session_matches_the_in_process_one(tmp_path):
 
 @pytest.mark.slow
 def test_goal_from_a_zenoh_client_in_realtime(tmp_path):
-    """Realtime clock, the trajectory not a participant: a goal by get, followed on the status key to done."""
-    stack = Stack(tmp_path, {"gateway": {"mode": "realtime"}})
+    """Realtime clock, the trajectory not a participant: a goal by get, followed on the status key to done.
+
+    At 250 Hz: three processes and a router answering each state within its period at 1 kHz is a benchmark
+    (bench/bench_stack.py), not what this test is about; on a loaded 2-core machine with a busy hypervisor the
+    controller's commands arrived more than a period late at 1 kHz and the gateway held the arm."""
+    stack = Stack(tmp_path, {"gateway": {"mode": "realtime", "control_rate_hz": 250.0}})
     bus = None
     try:
         stack.start("router")

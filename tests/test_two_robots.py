@@ -47,10 +47,22 @@ def test_commands_to_one_robot_never_move_the_other(tmp_path):
         goal = TrajectoryGoal(goal_id="left-only", frame="relative_base", pose=Pose([0.0, 0.05, 0.0], [1.0, 0.0, 0.0, 0.0]))
         (_, reply, ok), = bus.get(LEFT.trajectory_goal, payload=encode(goal))
         assert ok, reply
-        time.sleep(0.4 + json.loads(reply)["duration_s"] * 3)
-        moved = {r: float(np.linalg.norm(np.array(latest[r].pose_tool_base.position_m) - start[r])) for r in latest}
-        assert moved["left"] == pytest.approx(0.05, abs=0.005)
-        assert moved["right"] < 1e-4
+        def moved() -> dict[str, float]:
+            return {r: float(np.linalg.norm(np.array(latest[r].pose_tool_base.position_m) - start[r])) for r in latest}
+
+        # Until the left arm has settled at the goal (within 5 mm for a second): a loaded machine may hold it for a
+        # while (the gateway's watchdog) and delay the goal, which must still end there.
+        time.sleep(json.loads(reply)["duration_s"])
+        deadline, settled_since = time.monotonic() + 30, None
+        while time.monotonic() < deadline:
+            near = abs(moved()["left"] - 0.05) < 0.005
+            settled_since = (settled_since or time.monotonic()) if near else None
+            if settled_since is not None and time.monotonic() - settled_since >= 1.0:
+                break
+            time.sleep(0.1)
+        left = latest["left"]
+        assert moved()["left"] == pytest.approx(0.05, abs=0.005), (left.cycles_fresh, left.cycles_late, left.cycles_missed)
+        assert moved()["right"] < 1e-4
         right_config = json.loads(bus.get(RIGHT.controller_config)[0][1])
         left_config = json.loads(bus.get(LEFT.controller_config)[0][1])
         assert right_config["stiffness_translational_n_m"] == [500.0] * 3

@@ -142,6 +142,12 @@ def test_up_as_in_the_readme_zenoh_cli_goal_restart_and_ctrl_c(tmp_path, layout)
         assert statuses[-1].stiffness_effective[:3] == pytest.approx([800.0] * 3, abs=1.0)  # seen in the status
         goal_line = next(v for k, v in outputs.items() if "get -s lab/iiwa/trajectory/status" in k)
         goal_status = json.loads(goal_line.strip().splitlines()[-1])
+        # The README waits 2 s for the 3 cm goal; on a loaded machine the lockstep session runs slower than that
+        # assumes, so ask again (the same get) until it reports the goal's end.
+        deadline = time.monotonic() + 30
+        while goal_status["last_goal_state"] != "done" and time.monotonic() < deadline:
+            time.sleep(0.5)
+            goal_status = json.loads(bus.get(KEYS.trajectory_status)[0][1])
         assert (goal_status["last_goal_id"], goal_status["last_goal_state"]) == ("cli", "done"), goal_status
 
         # A goal through impctl, waited for.
