@@ -79,3 +79,20 @@ def test_tracking_through_fri_mock_from_the_command_line(tmp_path, capsys):
     assert len(data.truth["seq"]) > 0 and data.truth["seq"][0] >= data.origin_seq  # fri-mock's truth on the gateway's steps
     assert "Mode **realtime**, robot **fri-mock**" in (tmp_path / "tracking").joinpath(
         next(p.parent.name for p in (tmp_path / "tracking").rglob("report.md")), "report.md").read_text()
+
+
+def test_singularity_through_fri_mock_enters_holds_and_leaves(tmp_path):
+    """Through fri-mock the robot's own joint damping slows the creep into the straight elbow: the session gives the
+    way in more time there (APPROACH_S), and the experiment passes as it does in simulation."""
+    from services.experiments.singularity import APPROACH_S
+
+    sim, fri = (get("singularity").sessions(Options(short=True, robot=r))[0] for r in ("sim", "fri-mock"))
+    assert fri.steps - sim.steps == int((APPROACH_S["fri-mock"] - APPROACH_S["sim"]) * 1000)
+    outcome = run_experiment(get("singularity"), tmp_path, Options(short=True), robot="fri-mock")
+    doc = outcome.document
+    assert (doc["mode"], doc["robot"]) == ("realtime", "fri-mock")
+    assert doc["passed"], doc["checks"]
+    m = load_session(outcome.files[0])
+    metrics = json.loads((outcome.directory / "metrics.json").read_text())["metrics"]
+    assert metrics["singular_s"] > 2.0 and metrics["hold_tcp_peak_to_peak_m"] < 5e-3
+    assert m.config.gateway.backend == "fri"

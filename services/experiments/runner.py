@@ -11,6 +11,7 @@ Layout: ``<root>/<name>/<UTC start>/`` holds the recordings (``run<k>/`` subfold
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import sys
 import time
@@ -200,7 +201,7 @@ def run_experiment(experiment: Experiment, root: Path, options: Options | None =
     why = refusal(experiment, mode, robot)
     if why:
         raise ExperimentError(why)
-    options = options or Options()
+    options = dataclasses.replace(options or Options(), robot=robot)
     sessions = experiment.sessions(options)
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     outdir = root / experiment.name / stamp

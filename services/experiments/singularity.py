@@ -33,6 +33,11 @@ EXIT_SPEED_M_S = 0.02
 value. At the trajectory generator's default 0.2 m/s the elbow snapped out at 4-9 times the joints' maximum (sim),
 beyond what the controller's joint-speed braking can hold within the torque limits; at 0.02 m/s the fastest joint
 reaches 0.51 of its maximum, under the FRI gateway's 0.8 guard."""
+APPROACH_S = {"sim": 5.0, "fri-mock": 12.0}
+"""From the way in to the hold. The last millimetres into a straight elbow are a creep: the Cartesian spring's joint
+torque vanishes there (about 0.03 N m on joint 4 at 3 mm). Through fri-mock the robot's own joint damping in torque
+mode (1 N m s/rad, deploy/robots/fri-mock.toml) turns that into about 0.03 rad/s, so sigma_min reached 0.035 after 5 s
+and 0.03 only after 9 s (sim: under 0.03 within 5 s)."""
 EXIT_S = 12.0
 """From the exit goal to the end of the session: its 0.21 m at EXIT_SPEED_M_S, and a second to settle."""
 
@@ -43,7 +48,7 @@ def sessions(options: Options) -> list[Session]:
     script = Script()
     script.at(0.5, "controller/config", stiffness_nullspace_nm_rad=20.0, nullspace_target_rad=Q_SINGULAR_RAD)
     script.at(0.5, "trajectory/goal", goal_id="in", v_max_m_s=0.1, pose={"position_m": p_sing, "quat_wxyz": q_sing})
-    t_change = 0.5 + 5.0 + hold_s
+    t_change = 0.5 + APPROACH_S.get(options.robot, APPROACH_S["sim"]) + hold_s
     script.at(t_change, "controller/config", stiffness_nullspace_nm_rad=0.0,
               stiffness_translational_n_m=[4 * K_START_N_M] * 3)
     # Out along a short straight line (back and down): valid on either side of the straight elbow, where the arm may

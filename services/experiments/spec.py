@@ -30,6 +30,8 @@ class Options:
     seed: int = 0
     friction: bool = False
     """Joint friction on in the simulated robot (``[gateway] joint_friction``)."""
+    robot: str = "sim"
+    """Which robot the sessions run on (``sim`` or ``fri-mock``), for scenarios whose timing depends on it."""
 
 
 @dataclass
