@@ -70,7 +70,9 @@ def test_commands_to_one_robot_never_move_the_other(tmp_path):
     finally:
         if bus is not None:
             bus.close()
-        stack.stop()
+        # The recorder writes what it still holds before it finishes the file: on a loaded machine it runs seconds
+        # behind eight processes, so it gets longer than the default 5 s before it would be killed.
+        stack.stop(timeout_s=60.0)
 
     # One recording holds both arms, each on its own keys.
     files = sorted((tmp_path / "rec").glob("*.mcap"))
