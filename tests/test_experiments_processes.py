@@ -96,3 +96,18 @@ def test_singularity_through_fri_mock_enters_holds_and_leaves(tmp_path):
     metrics = json.loads((outcome.directory / "metrics.json").read_text())["metrics"]
     assert metrics["singular_s"] > 2.0 and metrics["hold_tcp_peak_to_peak_m"] < 5e-3
     assert m.config.gateway.backend == "fri"
+
+
+def test_computation_time_through_fri_mock_reports_the_reply_latency_not_the_period_as_compute(tmp_path):
+    outcome = run_experiment(get("computation_time"), tmp_path, Options(short=True), robot="fri-mock")
+    doc = outcome.document
+    assert doc["passed"], doc["checks"]
+    metrics = json.loads((outcome.directory / "metrics.json").read_text())["metrics"]
+    assert metrics["gateway_mode"] == "realtime"
+    # On the robot's 4 ms clock the state interval is the period; the reply path's own time is far below it.
+    assert metrics["cycle_ms"]["median"] == pytest.approx(4.0, abs=0.5)
+    latency = metrics["reply_latency_ms"]
+    assert 0.0 < latency["median"] < 4.0 and latency["median"] <= latency["p99"]
+    metrics_names = [c["metric"] for c in doc["checks"]]
+    assert any(n.startswith("FRI reply latency") for n in metrics_names)
+    assert not any("lockstep cycle" in n for n in metrics_names)

@@ -5,6 +5,9 @@ recording: the controller's own law time (``controller/status`` ``tick_compute_u
 kinematics, dynamics and the law), and the whole lockstep cycle of the composed session (gateway step, controller,
 trajectory generator, FT estimator, scenario and recorder in one process), from the recorder's arrival times of
 consecutive states. The other services publish no compute time of their own; the cycle time bounds their sum.
+On a clock (``--mode realtime``, ``--robot fri-mock``) consecutive states are a period apart whatever the compute, so
+the interval is reported as the clock's; through FRI the gateway's reply latency (kernel arrival of the robot's
+datagram to the reply sent: the gateway and the controller in its reply path) is the compute figure instead.
 Wall-clock figures depend on the machine and its load: they are reported beside the thesis', not accepted.
 """
 
@@ -41,24 +44,42 @@ def _stats(x: np.ndarray) -> dict[str, float]:
 def analyse(data: SessionData) -> dict[str, Any]:
     law_ms = data.status["compute_us"] * 1e-3
     cycle_ms = np.diff(data.state["log_time_s"]) * 1e3
+    latency_us = data.state["reply_latency_us"]
+    latency_us = latency_us[np.isfinite(latency_us) & (latency_us > 0)]  # 0: no reply for that state
     return {"law_ms": _stats(law_ms), "cycle_ms": _stats(cycle_ms), "steps": int(len(law_ms)),
-            "realtime_factor": float(data.period_s * len(cycle_ms) / max(np.sum(cycle_ms) * 1e-3, 1e-9))}
+            "realtime_factor": float(data.period_s * len(cycle_ms) / max(np.sum(cycle_ms) * 1e-3, 1e-9)),
+            "gateway_mode": data.config.gateway.mode,
+            "reply_latency_ms": _stats(latency_us * 1e-3) if len(latency_us) else None}
 
 
 def summarise(datas: list[SessionData], ms: list[dict[str, Any]]) -> Summary:
     m = ms[0]
     law, cycle = m["law_ms"], m["cycle_ms"]
     thesis = f"{THESIS_MS[0]}-{THESIS_MS[1]} ms per update loop, up to 1.25 ms (Fig. C.1)"
+    lockstep = m.get("gateway_mode", "lockstep") == "lockstep"
     checks = [
         Check("controller law per step: median / p99", f"{law['median']:.3f} / {law['p99']:.3f} ms", thesis, "reported", None),
-        Check("whole composed lockstep cycle: median / p99", f"{cycle['median']:.3f} / {cycle['p99']:.3f} ms", thesis,
-              "reported", None),
-        Check("every step timed", f"{m['steps']} steps", "-", "all > 0", bool(law["median"] > 0 and cycle["median"] > 0)),
+        Check("whole composed lockstep cycle: median / p99" if lockstep else
+              "state-to-state interval on the robot's clock (its period, not compute): median / p99",
+              f"{cycle['median']:.3f} / {cycle['p99']:.3f} ms", thesis if lockstep else "-", "reported", None),
     ]
-    notes = [f"Lockstep ran {m['realtime_factor']:.2f}x real time. The law's share of the cycle is "
-             f"{law['median'] / max(cycle['median'], 1e-9) * 100:.0f} % (medians); the rest is the simulation, the "
-             "other services and the recorder in the same process. Measured on whatever machine ran the experiment and "
-             "under its load; rerun on an idle machine before comparing with the thesis' robot PC."]
+    latency = m.get("reply_latency_ms")
+    if latency is not None:
+        checks.append(Check("FRI reply latency (datagram arrival to reply: gateway and controller): median / p99",
+                            f"{latency['median']:.3f} / {latency['p99']:.3f} ms", thesis, "reported", None))
+    checks.append(Check("every step timed", f"{m['steps']} steps", "-", "all > 0",
+                        bool(law["median"] > 0 and cycle["median"] > 0)))
+    if lockstep:
+        notes = [f"Lockstep ran {m['realtime_factor']:.2f}x real time. The law's share of the cycle is "
+                 f"{law['median'] / max(cycle['median'], 1e-9) * 100:.0f} % (medians); the rest is the simulation, the "
+                 "other services and the recorder in the same process."]
+    else:
+        notes = ["On a clock consecutive states are a period apart whatever the compute takes, so the interval shows "
+                 "the clock's regularity, not the cost of a loop" + (
+                     "; the FRI reply latency is the time from the robot's datagram to the reply carrying the torque "
+                     "computed from it." if latency is not None else ".")]
+    notes.append("Measured on whatever machine ran the experiment and under its load; rerun on an idle machine before "
+                 "comparing with the thesis' robot PC.")
     return Summary(m, checks, notes)
 
 
@@ -71,8 +92,13 @@ def plot(datas: list[SessionData], ms: list[dict[str, Any]], outdir: Path) -> li
     data = datas[0]
     fig, ax = plots.figure(2, height=2.6)
     t = data.t(data.status["seq"])
-    series = [(t, data.status["compute_us"] * 1e-3, "controller law [ms]"),
-              (data.t(data.state["seq"][1:]), np.diff(data.state["log_time_s"]) * 1e3, "composed cycle [ms]")]
+    second = (data.t(data.state["seq"][1:]), np.diff(data.state["log_time_s"]) * 1e3,
+              "composed cycle [ms]" if data.config.gateway.mode == "lockstep" else "state interval [ms]")
+    if ms[0].get("reply_latency_ms") is not None:  # through FRI: the reply path's own time
+        answered = np.isfinite(data.state["reply_latency_us"]) & (data.state["reply_latency_us"] > 0)
+        second = (data.t(data.state["seq"][answered]), data.state["reply_latency_us"][answered] * 1e-3,
+                  "FRI reply latency [ms]")
+    series = [(t, data.status["compute_us"] * 1e-3, "controller law [ms]"), second]
     for row, (ts, x, label) in enumerate(series):
         ax[row, 0].plot(ts, x, color="tab:red", lw=0.5, label="raw")
         ax[row, 0].plot(ts[MOVING_AVERAGE - 1:], _moving_average(x, MOVING_AVERAGE), color="k", lw=0.9,

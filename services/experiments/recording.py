@@ -165,7 +165,8 @@ def load_session(path: str | Path) -> SessionData:
         "stamp_s": lambda m: m.stamp_ns * 1e-9, "q": lambda m: m.q_rad, "dq": lambda m: m.dq_rad_s,
         "tau_commanded": lambda m: m.tau_commanded_nm, "tau_measured": lambda m: m.tau_measured_nm,
         "p": lambda m: m.pose_tool_base.position_m, "quat": lambda m: m.pose_tool_base.quat_wxyz,
-        "holding": lambda m: m.holding, "cycles_late": lambda m: m.cycles_late, "cycles_missed": lambda m: m.cycles_missed})
+        "holding": lambda m: m.holding, "cycles_late": lambda m: m.cycles_late, "cycles_missed": lambda m: m.cycles_missed,
+        "reply_latency_us": lambda m: m.fri.reply_latency_us if m.fri is not None else float("nan")})
     data.state["log_time_s"] = np.array([state_log_ns[k] * 1e-9 for k in data.state["seq"].tolist()])
     data.status = _rows(lists["controller/status"], {
         "pose_error": lambda m: m.pose_error, "p_ref": lambda m: m.reference_base.position_m,
