@@ -111,3 +111,16 @@ def test_computation_time_through_fri_mock_reports_the_reply_latency_not_the_per
     metrics_names = [c["metric"] for c in doc["checks"]]
     assert any(n.startswith("FRI reply latency") for n in metrics_names)
     assert not any("lockstep cycle" in n for n in metrics_names)
+
+
+def test_rotational_compliance_through_fri_mock_gives_way_by_more_than_20_degrees(tmp_path):
+    """The robot's own joint damping slows the rotation: through fri-mock each torque is held longer."""
+    from services.experiments.compliance import FRI_MOCK_HOLD_FACTOR
+
+    sim, fri = (get("rotational_compliance").sessions(Options(short=True, robot=r))[0] for r in ("sim", "fri-mock"))
+    assert fri.steps - sim.steps == int(3.0 * (FRI_MOCK_HOLD_FACTOR - 1.0) * 1000)  # one 3 s torque in --short
+    outcome = run_experiment(get("rotational_compliance"), tmp_path, Options(short=True), robot="fri-mock")
+    assert outcome.document["passed"], outcome.document["checks"]
+    metrics = json.loads((outcome.directory / "metrics.json").read_text())["metrics"]
+    assert 20.0 < metrics["max_rotation_error_deg"] < 25.8  # 0.9 N m on 2 N m/rad: 25.8 deg when fully settled
+    assert metrics["max_position_error_m"] < 2e-3

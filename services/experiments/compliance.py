@@ -68,8 +68,16 @@ def translational_sessions(options: Options) -> list[Session]:
     return [Session("K20-R200", config, int(t * 1000), script.build())]
 
 
+FRI_MOCK_HOLD_FACTOR = 2.0
+"""Through fri-mock each torque is held twice as long: the robot's own joint damping in torque mode (1 N m s/rad,
+deploy/robots/fri-mock.toml) beside the 2 N m/rad spring makes the rotation settle with a time constant of about 2 s,
+and a 3 s hold reached 20.0 deg of the 25.8 deg the spring gives way to 0.9 N m (sim, without it: within 3 s)."""
+
+
 def rotational_sessions(options: Options) -> list[Session]:
     hold, rest = (3.0, 1.0) if options.short else (4.0, 2.0)
+    if options.robot == "fri-mock":
+        hold *= FRI_MOCK_HOLD_FACTOR
     torques = [[0.9, 0.0, 0.0], [0.0, 0.9, 0.0], [0.0, 0.0, 0.9]]
     if options.short:
         torques = torques[:1]
