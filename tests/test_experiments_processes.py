@@ -104,8 +104,9 @@ def test_computation_time_through_fri_mock_reports_the_reply_latency_not_the_per
     assert doc["passed"], doc["checks"]
     metrics = json.loads((outcome.directory / "metrics.json").read_text())["metrics"]
     assert metrics["gateway_mode"] == "realtime"
-    # On the robot's 4 ms clock the state interval is the period; the reply path's own time is far below it.
-    assert metrics["cycle_ms"]["median"] == pytest.approx(4.0, abs=0.5)
+    # On the robot's 4 ms clock the states are a period apart on average (the recorder's arrival times come in bursts
+    # on a loaded machine: a median of 3.49 ms was seen); the reply path's own time is below the period.
+    assert metrics["cycle_ms"]["mean"] == pytest.approx(4.0, rel=0.15)
     latency = metrics["reply_latency_ms"]
     assert 0.0 < latency["median"] < 4.0 and latency["median"] <= latency["p99"]
     metrics_names = [c["metric"] for c in doc["checks"]]
