@@ -37,8 +37,10 @@ def _session_checks(document: dict, period_ms: float) -> None:
         assert clock["held_steps"] <= 0.05 * expected
         assert s["duration_s"] == pytest.approx(STEPS_S, abs=0.01)
         # The 20 cm trapezoid's 1.4 s after the goal at 0.1 s, in robot time; on a running clock the settling into
-        # tolerance may take longer (1.715 s seen once in CI on a loaded machine), but not half a second longer.
-        assert 1.3 < s["done_s"] < 2.0
+        # tolerance may take longer, since the trajectory is no participant and its references reach the controller
+        # later on a loaded machine (1.715 s seen in CI on one machine, 2.012 s on one twice as slow, with every cycle
+        # fresh), but not a second longer.
+        assert 1.3 < s["done_s"] < 2.5
 
 
 def test_tracking_realtime_twice_through_the_processes_reports_mode_robot_and_the_spread(tmp_path):
