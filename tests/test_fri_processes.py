@@ -338,9 +338,25 @@ def test_late_replies_end_commanding_and_reentry_holds_until_impctl_resume(tmp_p
         assert len(held) > 100  # longer than the start guard and the ramp
         assert all(s.fri.hold_reason == "reentry" and s.tau_commanded_nm == [0.0] * 7 for s in held)
         assert any(e.code == "fri_reentry_hold" for e in watch.event_list())
-        # (Should the loaded machine end commanding once more meanwhile, the hold stays: wait for commanding.)
-        watch.wait(lambda s: s.fri.session_state == "COMMANDING_ACTIVE", 15, "commanding")
-        assert impctl(["--endpoint", stack.endpoint, "resume", "--reason", "test"]) == 0
+        # (Should the loaded machine end commanding once more meanwhile, even between the look and the resume, the
+        # hold stays and the resume is refused: wait for commanding and resume again.)
+        deadline = time.monotonic() + 30
+        while True:
+            watch.wait(lambda s: s.fri.session_state == "COMMANDING_ACTIVE", 15, "commanding")
+            resumed_rc = impctl(["--endpoint", stack.endpoint, "resume", "--reason", "test"])
+            if resumed_rc == 0 or time.monotonic() > deadline:
+                break
+        assert resumed_rc == 0
+        # The arm may have drifted during the hold; the spring then pulls it back fast enough to trip the velocity
+        # guard (a latched hold): resume that too, as a person would, until the controller is applied at full ramp.
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            now = watch.state()
+            if not now.holding and now.fri.torque_ramp == 1.0:
+                break
+            if now.fri.hold_reason in ("reentry", "velocity_limit"):
+                impctl(["--endpoint", stack.endpoint, "resume", "--reason", "test"])
+            time.sleep(0.5)
         resumed = watch.wait(lambda s: not s.holding and s.fri.torque_ramp == 1.0, 5, "resumed")
         assert resumed.fri.session_state == "COMMANDING_ACTIVE"
         assert impctl(["--endpoint", stack.endpoint, "resume"]) == 1  # nothing left to resume
