@@ -9,7 +9,9 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import msgspec
 
@@ -35,6 +37,24 @@ def impctl_env() -> dict[str, str]:
     directory first on PATH, so that the ``python`` of a compose file's commands is the one running the tests."""
     bindir = str(Path(sys.executable).parent)
     return {**os.environ, "PYTHONPATH": str(ROOT), "PATH": bindir + os.pathsep + os.environ.get("PATH", "")}
+
+
+LATCHED_HOLDS = ("reentry", "velocity_limit")
+"""The FRI gateway's holds that only a resume ends."""
+
+
+def resume_latched_holds(latest: Callable[[], Any], resume: Callable[[], object], timeout_s: float = 20.0) -> None:
+    """Resume latched holds as a person would (a stall of this shared machine can end the session or trip the velocity
+    guard), until the controller is applied at full ramp or ``timeout_s`` passed; ``latest`` gives the newest
+    RobotState, ``resume`` sends one ``impctl resume``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        state = latest()
+        if not state.holding and state.fri.torque_ramp == 1.0:
+            return
+        if state.fri.hold_reason in LATCHED_HOLDS:
+            resume()
+        time.sleep(0.5)
 
 
 def alive(pid: int) -> bool:

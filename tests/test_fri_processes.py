@@ -28,7 +28,7 @@ from common.fri import fri_messages_pb2 as pb
 from common.fri.wire import COMMAND_MESSAGE_ID, MONITOR_MESSAGE_ID
 from common.keys import Keys
 from common.messages import Event, JointTorqueCommand, Perturbation, RobotState
-from tests.procs import Stack
+from tests.procs import Stack, resume_latched_holds
 
 KEYS = Keys()
 ROBUST = {"poor_consecutive_missing": 100, "poor_missing_fraction": 0.6, "fair_missing_fraction": 0.4,
@@ -349,14 +349,7 @@ def test_late_replies_end_commanding_and_reentry_holds_until_impctl_resume(tmp_p
         assert resumed_rc == 0
         # The arm may have drifted during the hold; the spring then pulls it back fast enough to trip the velocity
         # guard (a latched hold): resume that too, as a person would, until the controller is applied at full ramp.
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:
-            now = watch.state()
-            if not now.holding and now.fri.torque_ramp == 1.0:
-                break
-            if now.fri.hold_reason in ("reentry", "velocity_limit"):
-                impctl(["--endpoint", stack.endpoint, "resume", "--reason", "test"])
-            time.sleep(0.5)
+        resume_latched_holds(watch.state, lambda: impctl(["--endpoint", stack.endpoint, "resume", "--reason", "test"]))
         resumed = watch.wait(lambda s: not s.holding and s.fri.torque_ramp == 1.0, 5, "resumed")
         assert resumed.fri.session_state == "COMMANDING_ACTIVE"
         assert impctl(["--endpoint", stack.endpoint, "resume"]) == 1  # nothing left to resume

@@ -23,7 +23,7 @@ from common.codec import decode
 from common.config import BusConfig
 from common.keys import Keys
 from common.messages import ControllerStatus, JointTorqueCommand, RobotState
-from tests.procs import free_port, impctl_env, readme_zenoh_session, router_and_one
+from tests.procs import free_port, impctl_env, readme_zenoh_session, resume_latched_holds, router_and_one
 
 ROOT = Path(__file__).resolve().parents[1]
 KEYS = Keys()
@@ -293,11 +293,7 @@ def test_up_through_the_fri_path_against_fri_mock(tmp_path):
         time.sleep(0.5)
         # A stall of this machine may have ended the session or tripped a hold during the goal: resume latched holds
         # as a person would, until the controller is applied again at full ramp; the arm then goes on to the goal.
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline and (states[-1].holding or states[-1].fri.torque_ramp < 1.0):
-            if states[-1].fri.hold_reason in ("reentry", "velocity_limit"):
-                _impctl("--endpoint", endpoint, "resume", "--reason", "test")
-            time.sleep(0.5)
+        resume_latched_holds(lambda: states[-1], lambda: _impctl("--endpoint", endpoint, "resume", "--reason", "test"))
         time.sleep(1.0)
         moved = np.array(states[-1].pose_tool_base.position_m) - start
         assert moved == pytest.approx([0.0, 0.03, 0.0], abs=0.005)

@@ -41,11 +41,16 @@ def _stats(x: np.ndarray) -> dict[str, float]:
             "mean": float(np.mean(x))}
 
 
+def _replied(data: SessionData) -> np.ndarray:
+    """The states an FRI gateway replied to (NaN: not FRI; 0: no reply for that state)."""
+    latency_us = data.state["reply_latency_us"]
+    return np.isfinite(latency_us) & (latency_us > 0)
+
+
 def analyse(data: SessionData) -> dict[str, Any]:
     law_ms = data.status["compute_us"] * 1e-3
     cycle_ms = np.diff(data.state["log_time_s"]) * 1e3
-    latency_us = data.state["reply_latency_us"]
-    latency_us = latency_us[np.isfinite(latency_us) & (latency_us > 0)]  # 0: no reply for that state
+    latency_us = data.state["reply_latency_us"][_replied(data)]
     return {"law_ms": _stats(law_ms), "cycle_ms": _stats(cycle_ms), "steps": int(len(law_ms)),
             "realtime_factor": float(data.period_s * len(cycle_ms) / max(np.sum(cycle_ms) * 1e-3, 1e-9)),
             "gateway_mode": data.config.gateway.mode,
@@ -95,7 +100,7 @@ def plot(datas: list[SessionData], ms: list[dict[str, Any]], outdir: Path) -> li
     second = (data.t(data.state["seq"][1:]), np.diff(data.state["log_time_s"]) * 1e3,
               "composed cycle [ms]" if data.config.gateway.mode == "lockstep" else "state interval [ms]")
     if ms[0].get("reply_latency_ms") is not None:  # through FRI: the reply path's own time
-        answered = np.isfinite(data.state["reply_latency_us"]) & (data.state["reply_latency_us"] > 0)
+        answered = _replied(data)
         second = (data.t(data.state["seq"][answered]), data.state["reply_latency_us"][answered] * 1e-3,
                   "FRI reply latency [ms]")
     series = [(t, data.status["compute_us"] * 1e-3, "controller law [ms]"), second]
