@@ -76,11 +76,11 @@ class ReplyPathBus(Bus):
 
         return put_or_hold
 
-    def subscribe(self, key_expr: str, callback) -> None:
+    def subscribe(self, key_expr: str, callback, *, latest_only: bool = False) -> None:
         if key_expr == self.keys.state:
             self._on_state = callback
         else:
-            self.bus.subscribe(key_expr, callback)
+            self.bus.subscribe(key_expr, callback, latest_only=latest_only)
 
     def queryable(self, key: str, handler) -> None:
         self.bus.queryable(key, handler)

@@ -51,14 +51,15 @@ def test_a_script_drives_the_stack_through_the_client(tmp_path):
             assert np.all(np.diff(seqs) == 1), seqs
 
             # Gains: accepted, saturated with the controller's warning, or rejected whole.
+            # An accepted update takes effect at the controller's next step (under load, after the reply).
             assert robot.set_stiffness(translational=800) == []
-            assert robot.config().stiffness_translational_n_m == [800.0] * 3
+            _wait(lambda: robot.config().stiffness_translational_n_m == [800.0] * 3, 10, "the config in force")
             status = _wait(lambda: (s := robot.controller_status()) and abs(s.stiffness_effective[0] - 800) < 8 and s, 20,
                            "the effective stiffness reaching 800 N/m")
             assert isinstance(status, ControllerStatus)
             warnings = robot.set_stiffness(translational=[9000, 800, 800])
             assert any("saturated to 5000 N/m" in w for w in warnings), warnings
-            assert robot.config().stiffness_translational_n_m == [5000.0, 800.0, 800.0]
+            _wait(lambda: robot.config().stiffness_translational_n_m == [5000.0, 800.0, 800.0], 10, "the saturated config")
             with pytest.raises(imp.Rejected, match="minimum") as rejected:
                 robot.set_stiffness(translational=-5)
             assert "minimum" in rejected.value.reason

@@ -649,6 +649,38 @@ def test_node_reports_a_failing_step_and_goes_on():
     assert acks == [0, 1] and wrenches == [1]  # acked anyway: a lockstep session never stalls on it
 
 
+def test_node_outside_the_lockstep_clock_takes_the_newest_state_and_says_how_many_it_skipped():
+    from common.bus import LocalBus
+    from services.ft_estimator.node import FtEstimatorNode
+
+    subscribed = []
+
+    class Recording(LocalBus):
+        def subscribe(self, key_expr, callback, *, latest_only=False):
+            subscribed.append((key_expr, latest_only))
+            super().subscribe(key_expr, callback, latest_only=latest_only)
+
+    keys = Keys()
+    bus = Recording()
+    FtEstimatorNode(bus, make_config(gateway=dict(lockstep_participants=["ft_estimator"])), pin_model=PIN)
+    assert (keys.state, False) in subscribed  # a participant sees every state: the clock waits for it
+    subscribed.clear()
+    bus = Recording()
+    node = FtEstimatorNode(bus, make_config(), pin_model=PIN)
+    assert (keys.state, True) in subscribed
+    events, wrenches = [], []
+    bus.subscribe(keys.events, lambda k, p: events.append(decode(p, Event)))
+    bus.subscribe(keys.ft_wrench, lambda k, p: wrenches.append(decode(p, FtWrench).seq))
+    for seq in (0, 1, 2, 10, 11, 20):
+        bus.put(keys.state, encode(_state(seq)))
+    behind = [e for e in events if e.code == "ft_behind"]
+    assert wrenches == [0, 1, 2, 10, 11, 20] and node.states_skipped == 7 + 8
+    assert len(behind) == 1 and behind[0].seq == 10  # one warning per 5 s while it stays behind
+    assert behind[0].message.startswith("7 robot states skipped before step 10 (7 so far)")
+    bus.put(keys.state, encode(_state(0)))  # a restarted gateway counts from 0: nothing skipped
+    assert node.states_skipped == 15
+
+
 def test_impctl_ft_arguments_and_rendering(capsys):
     from services.impctl import cli
     from services.impctl.cmd_ft import wrench_line, wrench_table

@@ -98,7 +98,7 @@ class _Remote(LocalBus):
     def publisher(self, key: str, *, control: bool = False):
         return lambda payload: self.sent.append((key, payload))
 
-    def subscribe(self, key_expr: str, callback, *, remote_only: bool = False) -> None:
+    def subscribe(self, key_expr: str, callback, *, remote_only: bool = False, latest_only: bool = False) -> None:
         assert remote_only
         self.remote_subscribers.append((key_expr, callback))
 

@@ -42,8 +42,12 @@ class Bus(ABC):
         """Declare a publisher once. ``control`` keys are reliable, express and never dropped."""
 
     @abstractmethod
-    def subscribe(self, key_expr: str, callback: Callback) -> None:
-        """Call ``callback(key, payload)`` for every sample; keep callbacks short."""
+    def subscribe(self, key_expr: str, callback: Callback, *, latest_only: bool = False) -> None:
+        """Call ``callback(key, payload)`` for every sample; keep callbacks short.
+
+        ``latest_only``: while the callback is behind, a newer sample replaces the one still waiting (keep-last-one),
+        so a consumer slower than its producer works on the newest sample instead of falling ever further behind.
+        A bus that delivers synchronously is never behind and delivers every sample."""
 
     @abstractmethod
     def queryable(self, key: str, handler: QueryHandler) -> None:

@@ -137,9 +137,10 @@ class BridgedBus(LocalBus):
                 self._busy = False
             raise
 
-    def subscribe(self, key_expr: str, callback: Callback) -> None:
+    def subscribe(self, key_expr: str, callback: Callback, *, latest_only: bool = False) -> None:
         super().subscribe(key_expr, callback)
-        self.remote.subscribe(key_expr, lambda k, p: self._from_remote(k, p, callback), remote_only=True)
+        self.remote.subscribe(key_expr, lambda k, p: self._from_remote(k, p, callback), remote_only=True,
+                              latest_only=latest_only)
 
     def _from_remote(self, key: str, payload: bytes, target: Target) -> None:
         # Samples from outside keep their order among themselves (an input, then the clock ack that follows it,

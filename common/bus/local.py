@@ -52,7 +52,8 @@ class LocalBus(Bus):
             found = self._matching_cache[key] = [cb for expr, cb in self._subscribers if key_matches(expr, key)]
         return found
 
-    def subscribe(self, key_expr: str, callback: Callback) -> None:
+    def subscribe(self, key_expr: str, callback: Callback, *, latest_only: bool = False) -> None:
+        del latest_only  # delivery is synchronous: never behind
         self._subscribers.append((key_expr, callback))
         self._matching_cache = {}
 

@@ -113,6 +113,32 @@ def _tls_problem(sock: socket.socket, host: str, credentials: Credentials) -> st
         return f"refused the TLS handshake ({getattr(exc, 'reason', None) or exc}): does it ask for a client certificate?"
 
 
+class _LatestSlot:
+    """A keep-last-one subscription: at most one sample waits for the dispatcher, the newest."""
+
+    def __init__(self, callback: Callback) -> None:
+        self.callback = callback
+        self._lock = threading.Lock()
+        self._waiting: tuple[str, bytes] | None = None
+        self.replaced = 0
+        """Samples replaced by a newer one before the callback took them."""
+
+    def offer(self, key: str, payload: bytes) -> bool:
+        """Hold this sample; True when none was waiting (the dispatcher must then be told)."""
+        with self._lock:
+            empty = self._waiting is None
+            if not empty:
+                self.replaced += 1
+            self._waiting = (key, payload)
+            return empty
+
+    def deliver(self, _key: str, _payload: bytes) -> None:
+        with self._lock:
+            waiting, self._waiting = self._waiting, None
+        if waiting is not None:
+            self.callback(*waiting)
+
+
 class ZenohBus(Bus):
     """A zenoh session.
 
@@ -170,12 +196,21 @@ class ZenohBus(Bus):
         self._declared.append(pub)
         return pub.put
 
-    def subscribe(self, key_expr: str, callback: Callback, *, remote_only: bool = False) -> None:
-        """``remote_only``: samples from other sessions only (this session's own puts are not seen)."""
+    def subscribe(self, key_expr: str, callback: Callback, *, remote_only: bool = False,
+                  latest_only: bool = False) -> None:
+        """``remote_only``: samples from other sessions only (this session's own puts are not seen).
+        ``latest_only``: see ``Bus.subscribe``; the waiting sample keeps its place in the dispatch order."""
         samples = self._samples
+        if latest_only:
+            slot = _LatestSlot(callback)
 
-        def on_sample(sample: zenoh.Sample) -> None:  # on zenoh's network thread: queue it, nothing more
-            samples.put((callback, str(sample.key_expr), sample.payload.to_bytes()))
+            def on_sample(sample: zenoh.Sample) -> None:  # on zenoh's network thread: hold the newest only
+                key = str(sample.key_expr)
+                if slot.offer(key, sample.payload.to_bytes()):
+                    samples.put((slot.deliver, key, b""))
+        else:
+            def on_sample(sample: zenoh.Sample) -> None:  # on zenoh's network thread: queue it, nothing more
+                samples.put((callback, str(sample.key_expr), sample.payload.to_bytes()))
 
         with self._lock:
             if self._dispatcher is None:
@@ -188,7 +223,7 @@ class ZenohBus(Bus):
     def _dispatch(self) -> None:
         while True:
             item = self._samples.get()
-            if item is None:
+            if item is None or self._closed:
                 return
             callback, key, payload = item
             try:
@@ -231,6 +266,12 @@ class ZenohBus(Bus):
             if self._closed:
                 return
             self._closed = True
+        # The dispatcher first: samples still queued are dropped (their node has stopped), and no callback can then
+        # put on a publisher undeclared under it (a node behind by thousands of samples logged a fault for each).
+        self._samples.put(None)
+        dispatcher = self._dispatcher
+        if dispatcher is not None and dispatcher is not threading.current_thread():
+            dispatcher.join(timeout=2.0)
         for item in reversed(self._declared):
             try:
                 item.undeclare()
@@ -238,7 +279,3 @@ class ZenohBus(Bus):
                 pass
         self._declared.clear()
         self.session.close()
-        self._samples.put(None)  # the dispatcher ends after the samples already queued
-        dispatcher = self._dispatcher
-        if dispatcher is not None and dispatcher is not threading.current_thread():
-            dispatcher.join(timeout=2.0)

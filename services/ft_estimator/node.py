@@ -4,12 +4,15 @@ Reads ``robot/state`` and ``ft/zero`` (put, or a get carrying the request, which
 writes ``ft/wrench`` every state and ``events``. The estimate runs inside the state callback, so states
 are handled one by one, in order, with no thread hop. When the session lists ``ft_estimator`` among
 ``[gateway] lockstep_participants``, it acknowledges every state on ``clock/ack`` after publishing its
-estimate, so a lockstep recording holds the estimate of every step.
+estimate, so a lockstep recording holds the estimate of every step. Otherwise nothing waits for it: when it
+is slower than the robot state it takes the newest state waiting (``ft_behind`` says how many it skipped),
+so the estimate stays current instead of falling behind.
 """
 
 from __future__ import annotations
 
 import threading
+import time
 
 from common.bus import Bus, serve_input
 from common.codec import InvalidMessage, decode, encode
@@ -19,6 +22,9 @@ from common.keys import Keys
 from common.messages import FtZero, RobotState, TickAck
 from common.robot_model import load_pinocchio
 from services.ft_estimator.core import SOURCE, FtEstimator, Rejected
+
+#: At most one ``ft_behind`` warning in this many seconds [s].
+SKIP_REPORT_S = 5.0
 
 
 class FtEstimatorNode:
@@ -36,7 +42,12 @@ class FtEstimatorNode:
         # A get with or without a request zeroes; the reply confirms it is queued (or says why not).
         serve_input(bus, self.keys.ft_zero, self._submit)
         bus.queryable(self.keys.key("ft", "config"), lambda k, p: encode(config.ft))
-        bus.subscribe(self.keys.state, self._on_state)
+        # Outside the lockstep clock nothing waits for the estimate: a loaded machine would leave it ever further
+        # behind the arm (5 000 states seen), so it works on the newest state and says when it skipped some.
+        bus.subscribe(self.keys.state, self._on_state, latest_only=not self.ack)
+        self.states_skipped = 0
+        self._last_seq: int | None = None
+        self._skip_reported_s: float | None = None
         bus.declare_token(self.keys.alive(SOURCE))
 
     def _submit(self, key: str, payload: bytes) -> dict | str:
@@ -64,6 +75,7 @@ class FtEstimatorNode:
         state = self.events.decode(payload, RobotState, key)
         if state is None:
             return
+        self._note_skipped(state)
         try:
             with self._lock:
                 result = self.core.step(state)
@@ -80,3 +92,17 @@ class FtEstimatorNode:
                 self.events.publish(event)
         if self.ack:  # also after a failed step: the lockstep session must go on
             self._put_ack(encode(TickAck(seq=state.seq, stamp_ns=state.stamp_ns, source=SOURCE)))
+
+    def _note_skipped(self, state: RobotState) -> None:
+        """Count the states the estimator fell behind on; one warning per ``SKIP_REPORT_S`` while it goes on."""
+        last, self._last_seq = self._last_seq, state.seq
+        if last is None or state.seq <= last + 1:  # in order, or a restarted gateway counting from 0 again
+            return
+        self.states_skipped += state.seq - last - 1
+        now_s = time.monotonic()
+        if self._skip_reported_s is None or now_s - self._skip_reported_s >= SKIP_REPORT_S:
+            self._skip_reported_s = now_s
+            self.events.emit("warning", "ft_behind", f"{state.seq - last - 1} robot states skipped before step "
+                             f"{state.seq} ({self.states_skipped} so far): the estimator is slower than the robot "
+                             "state and estimates from the newest", key=self.keys.state, seq=state.seq,
+                             stamp_ns=state.stamp_ns)

@@ -1,0 +1,92 @@
+"""The zenoh bus's delivery over a real router: every sample in order, keep-last-one for a slow consumer, and a
+close that drops a backlog instead of running it into undeclared publishers."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from common.bus import ZenohBus
+from common.config import BusConfig
+from tests.procs import Stack
+
+KEY = "test/bus/samples"
+SENT = 200
+
+
+def _wait(predicate, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def _sessions(stack: Stack) -> tuple[ZenohBus, ZenohBus]:
+    stack.start("router")
+    config = BusConfig(endpoint=stack.endpoint)
+    return ZenohBus(config, mode="client"), ZenohBus(config, mode="client")
+
+
+def test_a_slow_latest_only_subscriber_gets_the_newest_in_order_and_a_plain_one_gets_every_sample(tmp_path):
+    stack = Stack(tmp_path)
+    producer = consumer = None
+    try:
+        producer, consumer = _sessions(stack)
+        every, newest = [], []
+
+        def slow(key: str, payload: bytes) -> None:
+            newest.append(int(payload))
+            time.sleep(0.01)  # 100 samples/s at most, against a burst of 200 at once
+
+        consumer.subscribe(KEY, lambda k, p: every.append(int(p)))
+        consumer.subscribe(KEY, slow, latest_only=True)
+        put = producer.publisher(KEY, control=True)
+        time.sleep(0.5)  # the subscriptions reach the router
+        for i in range(SENT):
+            put(str(i).encode())
+        assert _wait(lambda: len(every) == SENT and newest and newest[-1] == SENT - 1, 10.0), (len(every), newest[-3:])
+        time.sleep(0.1)
+        assert every == list(range(SENT))
+        assert newest[-1] == SENT - 1 and all(a < b for a, b in zip(newest, newest[1:], strict=False)), newest
+        assert len(newest) < SENT // 4, len(newest)  # the burst took ~1 ms: nearly all of it was replaced
+    finally:
+        for bus in (producer, consumer):
+            if bus is not None:
+                bus.close()
+        stack.stop()
+
+
+def test_close_drops_the_backlog_and_no_callback_runs_after_it(tmp_path):
+    stack = Stack(tmp_path)
+    producer = consumer = None
+    try:
+        producer, consumer = _sessions(stack)
+        handled, started = [], threading.Event()
+        echo = consumer.publisher("test/bus/echo")
+
+        def slow(key: str, payload: bytes) -> None:
+            started.set()
+            time.sleep(0.02)
+            echo(payload)  # a callback that publishes, as every node does
+            handled.append(int(payload))
+
+        consumer.subscribe(KEY, slow)
+        put = producer.publisher(KEY, control=True)
+        time.sleep(0.5)
+        for i in range(SENT):  # 4 s of work for the callback
+            put(str(i).encode())
+        assert started.wait(5.0)
+        t0 = time.monotonic()
+        consumer.close()
+        closed_s = time.monotonic() - t0
+        n = len(handled)
+        time.sleep(0.3)
+        assert closed_s < 1.0, closed_s  # the callback under way finishes, the queued ones are dropped
+        assert len(handled) == n < SENT // 2, (n, len(handled))
+    finally:
+        for bus in (producer, consumer):
+            if bus is not None:
+                bus.close()
+        stack.stop()
