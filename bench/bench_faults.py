@@ -103,15 +103,15 @@ class Launch:
 
 
 class States:
-    """Every robot state an observer session sees: arrival time, seq, holding, commanded torque."""
+    """Every robot state an observer session sees: arrival time, seq, holding, the gateway's missed-cycle count."""
 
     def __init__(self, bus, key: str) -> None:
-        self.items: list[tuple[float, int, bool]] = []
+        self.items: list[tuple[float, int, bool, int]] = []
         bus.subscribe(key, self._on)
 
     def _on(self, key: str, payload: bytes) -> None:
         state = json.loads(payload)
-        self.items.append((time.monotonic(), state["seq"], bool(state.get("holding"))))
+        self.items.append((time.monotonic(), state["seq"], bool(state.get("holding")), state.get("cycles_missed", 0)))
 
     def last_seq(self) -> int:
         return self.items[-1][1] if self.items else -1
@@ -209,8 +209,12 @@ def analyse_recordings(directory: Path) -> dict:
                 if channel.topic == "lab/iiwa/robot/state":
                     seqs.append(json.loads(message.data)["seq"])
                     times.append(message.log_time)
-                elif channel.topic == "lab/iiwa/events" and json.loads(message.data).get("code") == "recording_gap":
-                    gap_events += 1
+                elif channel.topic == "lab/iiwa/events":
+                    event = json.loads(message.data)
+                    # The robot state's gaps only: the FT estimator outside the clock skips states when behind
+                    # (ft_behind), and its ft/wrench gaps are marked as well.
+                    if event.get("code") == "recording_gap" and event.get("key") == "lab/iiwa/robot/state":
+                        gap_events += 1
         jumps = [(a, b) for a, b in zip(seqs, seqs[1:], strict=False) if b > a + 1]
         last_jump_at = max((i for i, (a, b) in enumerate(zip(seqs, seqs[1:], strict=False)) if b > a + 1), default=-1)
         after = seqs[last_jump_at + 1:]
@@ -288,9 +292,13 @@ def router_and_recorder_kill(workdir: Path, mode: str = "lockstep") -> dict:
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and not [s for s in states.items if s[0] > t_kill and s[1] > seq_at_kill + 10]:
             time.sleep(0.1)
+        before = [s for s in states.items if s[0] <= t_kill]
         after = [s for s in states.items if s[0] > t_kill]
         r["resumed"] = bool(after) and after[-1][1] > seq_at_kill + 10
+        # Whether this observer still sees the hold depends on who reconnects first (it, or the controller); the
+        # gateway's own count of cycles without a fresh command says it either way.
         r["holding_seen_after_outage"] = any(s[2] for s in after[:50])
+        r["missed_across_outage"] = after[0][3] - before[-1][3] if after and before else None
         time.sleep(2.0)
         # The recorder next: on-failure brings it back, and it continues the session in the next part.
         n_events = len(launch.events)
@@ -323,7 +331,8 @@ def print_report(r: dict) -> None:
     print("reconnected (liveliness token back, s after the router listened again): "
           + ", ".join(f"{k} {v if v is not None else 'NOT BACK'}" for k, v in r["reconnect_s"].items()))
     print(f"control: resumed {r['resumed']}; gateway holding in the first states after the outage: "
-          f"{r['holding_seen_after_outage']}; longest wait between recorded states {r['recording']['longest_state_wait_s']} s")
+          f"{r['holding_seen_after_outage']}, cycles missed across the outage {r['missed_across_outage']}; "
+          f"longest wait between recorded states {r['recording']['longest_state_wait_s']} s")
     t = r["torque_steps_nm"]
     print(f"commanded torque (largest overlay {t['max_overlay']:.2f} N m): largest change between consecutive steps "
           f"{t['controlled']:.4f} N m under control, {t['hold_start']:.4f} N m where a hold began, {t['held']:.4f} N m "
