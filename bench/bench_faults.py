@@ -298,7 +298,12 @@ def router_and_recorder_kill(workdir: Path, mode: str = "lockstep") -> dict:
         # Whether this observer still sees the hold depends on who reconnects first (it, or the controller); the
         # gateway's own count of cycles without a fresh command says it either way.
         r["holding_seen_after_outage"] = any(s[2] for s in after[:50])
-        r["missed_across_outage"] = after[0][3] - before[-1][3] if after and before else None
+        # Across the jump in seq that the outage left in what this observer saw (states in flight at the kill still
+        # arrive after it).
+        seen = before + after
+        jump = next((i for i in range(len(before), len(seen)) if seen[i][1] > seen[i - 1][1] + 1), None) \
+            if before else None
+        r["missed_across_outage"] = seen[jump][3] - seen[jump - 1][3] if jump is not None else None
         time.sleep(2.0)
         # The recorder next: on-failure brings it back, and it continues the session in the next part.
         n_events = len(launch.events)

@@ -60,7 +60,7 @@ def test_router_killed_in_realtime_with_every_sample_through_it(tmp_path):
     assert parts[0]["state_jumps"] >= 1 and parts[0]["gap_events"] >= 1, parts[0]  # the outage, marked
     # The gateway held the arm while no command could arrive: it counted far more cycles without a fresh command
     # than its watchdog waits (0.05 s), and the recording has a hold ending in a resume (below).
-    assert r["missed_across_outage"] > 10 * 0.05 * r["rate_hz"], r["missed_across_outage"]
+    assert r["missed_across_outage"] is not None and r["missed_across_outage"] > 10 * 0.05 * r["rate_hz"], r
     # Control resumes from the torque the hold applied at the state it answers: within the rate limit, plus at most
     # the hold's own change over the one step the answer takes. (Where the gateway drops to a hold, and where a
     # missed cycle leaves a step without a fresh command, the gateway changes the torque at once: see bench_faults.)
