@@ -3,6 +3,7 @@ Foxglove transforms, control and recovery of a cut file. Every file is read back
 
 from __future__ import annotations
 
+import io
 import json
 import random
 import re
@@ -15,6 +16,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap.stream_reader import breakup_chunk
+from mcap.writer import CompressionType, Writer
 
 from common.codec import encode
 from common.config import StackConfig
@@ -25,11 +27,12 @@ from services.composed import record_composed_session
 from services.impctl import cli
 from services.playback.recover import recover
 from services.playback.source import open_recording
+from services.recorder.mcap_fast import fast_messages
 from services.recorder.node import RecorderNode
 from services.recorder.schemas import message_schema
 from services.recorder.stats import Header, SessionStats
 from services.recorder.taps import TappedLocalBus
-from services.recorder.writer import SessionRecorder
+from services.recorder.writer import RecordingFile, SessionRecorder
 from services.scenario.core import load_script
 
 SCRIPT = """
@@ -198,6 +201,54 @@ def test_core_writes_every_message_byte_exact_with_its_times_and_counts_the_gaps
     assert keys["robot/state"]["undecodable"] == 1
     assert keys["robot/command"]["missing"] == len(dropped)
     assert meta["recorder_summary"]["session_missing"] == str(2 * len(dropped))
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.NONE])
+def test_the_fast_message_path_writes_the_same_bytes_as_mcaps_own(session, compression, tmp_path):
+    """The session's messages (several channels, times out of order across them) through mcap's Writer twice: with
+    its own chunk builder and with ``FastChunkBuilder``; small chunks, so many chunks and indexes are compared."""
+    with session.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        messages = [(c.id, m.log_time, m.data, m.publish_time, m.sequence)
+                    for _, c, m in reader.iter_messages(log_time_order=False)]
+    rng = random.Random(3)
+    messages += [(cid, t - rng.randrange(10**6), data, pt, seq) for cid, t, data, pt, seq in messages[:500]]
+    files = []
+    for fast in (False, True):
+        out = io.BytesIO()
+        writer = Writer(out, chunk_size=16 * 1024, compression=compression)
+        if fast:
+            assert fast_messages(writer) is None
+        writer.start(profile="", library="test")
+        for schema in summary.schemas.values():
+            writer.register_schema(schema.name, schema.encoding, schema.data)
+        for channel in summary.channels.values():
+            writer.register_channel(channel.topic, channel.message_encoding, channel.schema_id, channel.metadata)
+        for cid, log_time, data, publish_time, sequence in messages:
+            writer.add_message(cid, log_time, data, publish_time, sequence)
+        writer.finish()
+        files.append(out.getvalue())
+    assert files[0] == files[1]
+    fast_summary = make_reader(io.BytesIO(files[1])).get_summary()
+    assert len(messages) > 3000 and len(fast_summary.chunk_indexes) > 20
+    assert {c.compression for c in fast_summary.chunk_indexes} == {"zstd" if compression == CompressionType.ZSTD else ""}
+    assert sum(fast_summary.statistics.channel_message_counts.values()) == len(messages)
+    with pytest.raises(AssertionError):  # the comparison can fail: one sequence number changed shows
+        out = io.BytesIO()
+        writer = Writer(out, chunk_size=16 * 1024, compression=compression)
+        fast_messages(writer)
+        writer.start(profile="", library="test")
+        for schema in summary.schemas.values():
+            writer.register_schema(schema.name, schema.encoding, schema.data)
+        for channel in summary.channels.values():
+            writer.register_channel(channel.topic, channel.message_encoding, channel.schema_id, channel.metadata)
+        for i, (cid, log_time, data, publish_time, sequence) in enumerate(messages):
+            writer.add_message(cid, log_time, data, publish_time, sequence + (i == 777))
+        writer.finish()
+        assert out.getvalue() == files[0]
+    assert fast_messages(writer) is not None  # a writer with chunked records already keeps its builder
+    assert RecordingFile(tmp_path / "fast-check.mcap", {}, chunk_size=1024, compression="zstd").slow_path is None
 
 
 def test_split_by_size_and_by_duration_keeps_every_message_once_in_order(tmp_path):

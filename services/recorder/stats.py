@@ -85,8 +85,12 @@ class KeyStats:
             self.undecodable += 1
             return 0
         seq = header.seq
-        self.first_seq = seq if self.first_seq is None else min(self.first_seq, seq)
-        self.last_seq = seq if self.last_seq is None else max(self.last_seq, seq)
+        if self.first_seq is None:
+            self.first_seq = self.last_seq = seq
+        elif seq > self.last_seq:  # the usual case first: one comparison per message
+            self.last_seq = seq
+        elif seq < self.first_seq:
+            self.first_seq = seq
         if not self.stream:
             return 0
         stream = self.sources.get(header.source)

@@ -15,6 +15,7 @@ File layout (one file per session part):
 
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,10 +27,13 @@ from mcap.writer import CompressionType, Writer
 from common.config import StackConfig
 from services.recorder.foxglove import ARM_INPUTS, LOG_TOPIC, SCENE_TOPIC, TRANSFORMS_TOPIC, WRENCH_TOPIC, ArmScene
 from services.recorder.keys import canonical_key, message_type, relative_key
+from services.recorder.mcap_fast import fast_messages
 from services.recorder.metadata import SESSION_METADATA, SUMMARY_METADATA, session_metadata
 from services.recorder.naming import check_session_id, last_part, new_session_id, recording_path
 from services.recorder.schemas import MESSAGE_ENCODING, SCHEMA_ENCODING, foxglove_schema, message_schema
 from services.recorder.stats import SessionStats, read_header
+
+_log = logging.getLogger(__name__)
 
 PROFILE = ""
 LIBRARY = "impedance-stack recorder"
@@ -70,6 +74,10 @@ class RecordingFile:
         self._file = _DirectFile(path)
         self._writer = Writer(self._file, chunk_size=chunk_size,
                               compression=CompressionType.ZSTD if compression == "zstd" else CompressionType.NONE)
+        self.slow_path = fast_messages(self._writer)
+        """Why the library's own message path is used (None: the fast builder, same bytes)."""
+        if self.slow_path is not None:
+            _log.warning("recording with mcap's own message path (slower, same bytes): %s", self.slow_path)
         self._writer.start(profile=PROFILE, library=LIBRARY)
         self._writer.add_metadata(SESSION_METADATA, metadata)
         self._schemas: dict[str, int] = {}
@@ -125,12 +133,23 @@ class RecordingFile:
             self._file.close()
 
 
-@dataclass
+@dataclass(frozen=True)
 class Handled:
     """What one incoming message did: the gap it revealed (steps missing before it) and its key."""
 
     relative_key: str
     missing: int
+
+
+@dataclass(frozen=True)
+class _Route:
+    """What a (key, way of arrival) maps to, worked out once: the per-message path only looks it up."""
+
+    relative: str
+    canonical: str
+    stats_key: str
+    arm_input: bool
+    nothing_missing: Handled
 
 
 class SessionRecorder:
@@ -160,6 +179,8 @@ class SessionRecorder:
         self._arm: ArmScene | None = None
         self._arm_failed: str | None = None
         self.max_backlog = 0
+        self._routes: dict[tuple[str, str], _Route] = {}
+        self._split_bytes = self.params.split_size_mb * 1e6 if self.params.split_size_mb > 0 else 0.0
 
     # -- files ----------------------------------------------------------------------------------
 
@@ -226,25 +247,33 @@ class SessionRecorder:
                 self._arm_failed = f"off: {exc}"
         return self._arm
 
+    def _route(self, key: str, via: str) -> _Route:
+        route = self._routes.get((key, via))
+        if route is None:
+            relative = relative_key(key, self.prefix)
+            canonical = canonical_key(relative) or relative
+            route = self._routes[(key, via)] = _Route(
+                relative, canonical, relative if via == "put" else f"{relative}?{via}",
+                canonical in ARM_INPUTS and via == "put", Handled(relative, 0))
+        return route
+
     def handle(self, log_time_ns: int, key: str, payload: bytes, via: str = "put") -> Handled:
         """Record one message that arrived at ``log_time_ns``; returns the gap it revealed."""
         file = self.file
-        relative = relative_key(key, self.prefix)
+        route = self._route(key, via)
         if file is None:
-            return Handled(relative, 0)
+            return route.nothing_missing
         header = read_header(payload)
-        canonical = canonical_key(relative) or relative
-        stats_key = relative if via == "put" else f"{relative}?{via}"
-        missing = self.session_stats.add(stats_key, header) if via == "put" else 0
-        file.stats.add(stats_key, header)
-        file.add(file.channel(key, via, relative), log_time_ns, 0 if header is None else header.stamp_ns, payload)
-        if header is not None and canonical in ARM_INPUTS and via == "put":
+        missing = self.session_stats.add(route.stats_key, header) if via == "put" else 0
+        file.stats.add(route.stats_key, header)
+        file.add(file.channel(key, via, route.relative), log_time_ns, 0 if header is None else header.stamp_ns, payload)
+        if route.arm_input and header is not None:
             arm = self._arm_scene()
-            if arm is not None and arm.wants(header.seq, canonical):
-                self._write_arm(arm, key, relative, canonical, payload, log_time_ns, header.stamp_ns)
-        if self.params.split_size_mb > 0 and file.bytes_written >= self.params.split_size_mb * 1e6:
+            if arm is not None and arm.wants(header.seq, route.canonical):
+                self._write_arm(arm, key, route.relative, route.canonical, payload, log_time_ns, header.stamp_ns)
+        if self._split_bytes and file.bytes_written >= self._split_bytes:
             self.open(log_time_ns)
-        return Handled(relative, missing)
+        return Handled(route.relative, missing) if missing else route.nothing_missing
 
     def _write_arm(self, arm: ArmScene, key: str, relative: str, canonical: str, payload: bytes, log_time_ns: int,
                    stamp_ns: int) -> None:
