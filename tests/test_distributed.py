@@ -178,6 +178,7 @@ def test_realtime_watchdog_holds_when_the_controller_is_killed(tmp_path):
         after = [decode(p, RobotState) for p in states.items[n_before:]]
         holds = [e for e in (decode(x, Event) for x in events.items) if e.code == "watchdog_hold" and e.seq > kill_state.seq]
         assert holds, stack.log("gateway")
+        assert "the controller stopped answering" in holds[0].message, holds[0].message  # the cause, named
         timeout_steps = timeout_s * rate_hz
         assert 0 < holds[0].seq - last_command_seq <= timeout_steps + 2
         p_kill = np.asarray(kill_state.pose_tool_base.position_m)

@@ -1,7 +1,7 @@
 """The realtime command supervisor: fresh, late, missed, hold and resume, in robot steps."""
 
 from common.messages import JointTorqueCommand
-from services.gateway.watchdog import CommandSupervisor
+from services.gateway.watchdog import CommandSupervisor, hold_cause
 
 
 def cmd(seq):
@@ -32,3 +32,13 @@ def test_no_command_at_all_holds_after_the_timeout_from_start():
     s = CommandSupervisor(timeout_s=0.003, period_s=0.001)
     holds = [k for k in range(100, 110) if s.select(k, None).event == "hold"]
     assert holds == [104]
+
+
+def test_the_hold_event_names_its_cause():
+    assert hold_cause(60, None, None, 0.05, 1000.0) == "no command has arrived yet: is the controller running?"
+    late = hold_cause(1200, 1195, 0.001, 0.05, 1000.0)  # answers keep coming, five steps behind
+    assert late.startswith("commands still arrive, but 5 steps behind") and "slower than 1000 Hz" in late
+    assert "control_rate_hz" in late and "--layout composed" in late
+    stopped = hold_cause(1200, 1149, 0.049, 0.05, 1000.0)  # the last answer came late, then none
+    assert stopped.startswith("the last command arrived 49 ms ago (it answered step 1149, 51 steps ago)")
+    assert "stopped answering" in hold_cause(1200, 1100, 0.3, 0.05, 1000.0)

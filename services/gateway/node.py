@@ -26,7 +26,7 @@ from common.keys import Keys
 from common.messages import JointTorqueCommand, Perturbation, TickAck
 from services.gateway.sim_core import SOURCE, PerturbationRejected, SimRobot
 from services.gateway.torque_fade import TorqueFade
-from services.gateway.watchdog import CommandSupervisor
+from services.gateway.watchdog import CommandSupervisor, hold_cause
 from services.runtime import sleep_until
 
 
@@ -58,6 +58,7 @@ class GatewayNode:
         self._lock = threading.RLock()
         self._cond = threading.Condition(self._lock)
         self._command: JointTorqueCommand | None = None
+        self._command_arrived_ns = 0
         self._acks: set[str] = set()
         self._hold_q: np.ndarray | None = None
         self._last_progress = time.monotonic()
@@ -82,6 +83,7 @@ class GatewayNode:
         with self._cond:
             if self._command is None or command.seq >= self._command.seq:
                 self._command = command
+                self._command_arrived_ns = time.perf_counter_ns()
             if self.gateway.mode == "lockstep":
                 self._try_step_locked()
             else:
@@ -182,9 +184,13 @@ class GatewayNode:
                 decision = self.supervisor.select(seq, self._command)
                 if decision.event == "hold":
                     self._hold_q = self.sim.q
+                    newest = self._command
+                    since_s = None if newest is None else (time.perf_counter_ns() - self._command_arrived_ns) * 1e-9
+                    cause = hold_cause(seq, None if newest is None else newest.seq, since_s,
+                                       self.gateway.watchdog_timeout_s, 1e9 / period_ns)
                     self.events.emit("warning", "watchdog_hold",
-                                     f"no fresh command for {self.gateway.watchdog_timeout_s * 1e3:.0f} ms: holding the arm",
-                                     seq=seq, stamp_ns=self.sim.stamp_ns)
+                                     f"no fresh command for {self.gateway.watchdog_timeout_s * 1e3:.0f} ms: holding the "
+                                     f"arm; {cause}", seq=seq, stamp_ns=self.sim.stamp_ns)
                 elif decision.event == "resume":
                     self.events.emit("info", "watchdog_resume", "fresh commands again: control resumed",
                                      seq=seq, stamp_ns=self.sim.stamp_ns)

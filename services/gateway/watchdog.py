@@ -66,3 +66,20 @@ class CommandSupervisor:
     @property
     def counts(self) -> tuple[int, int, int]:
         return self.fresh, self.late, self.missed
+
+
+def hold_cause(seq: int, newest_seq: int | None, since_newest_s: float | None, timeout_s: float,
+               rate_hz: float) -> str:
+    """Why the watchdog holds at step ``seq``, for the event: no controller, a controller that stopped, or one that
+    still answers but too late for this clock (``since_newest_s``: wall time since the newest command arrived)."""
+    if newest_seq is None or since_newest_s is None:
+        return "no command has arrived yet: is the controller running?"
+    behind = seq - newest_seq
+    # Commands answering too late still come about every period; a stopped controller's last one is about a timeout
+    # old when the hold starts (less a period when it came late): half the timeout tells the two apart.
+    if since_newest_s <= 0.5 * timeout_s:
+        return (f"commands still arrive, but {behind} steps behind the state they should answer: the controller is "
+                f"slower than {rate_hz:g} Hz here (lower [gateway] control_rate_hz, or run the controller in the robot's "
+                "process: impctl up --layout composed)")
+    return (f"the last command arrived {since_newest_s * 1e3:.0f} ms ago (it answered step {newest_seq}, {behind} steps "
+            "ago): the controller stopped answering, or the link to it is down")
