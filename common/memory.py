@@ -37,3 +37,24 @@ def release_free_memory() -> bool:
     library has no ``malloc_trim``."""
     trim = _malloc_trim()
     return bool(trim(0)) if trim is not None else False
+
+
+M_ARENA_MAX = -8
+"""glibc's ``mallopt`` parameter for the most arenas malloc keeps (malloc.h)."""
+
+
+def limit_arenas(count: int) -> bool:
+    """Let glibc keep at most ``count`` malloc arenas (call before threads start); True when it took the setting.
+
+    Each thread that allocates gets an arena of its own, up to eight per core, and memory one thread frees stays in
+    that arena's holes: a process whose receive threads, pump threads and writer pass every message along keeps a
+    high-water mark in each. Fewer arenas share their free space."""
+    name = ctypes.util.find_library("c")
+    try:
+        mallopt = ctypes.CDLL(name).mallopt if name else None
+    except (OSError, AttributeError):
+        return False
+    if mallopt is None:
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return bool(mallopt(M_ARENA_MAX, count))

@@ -14,6 +14,7 @@ import signal
 import sys
 import threading
 
+from common.memory import limit_arenas
 from services.runtime import parse_args, session_config
 
 
@@ -61,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="recorder %(levelname)s %(message)s")
     # Hand the GIL over every 0.2 ms (not 5 ms): the pump threads stamp arrivals without waiting long.
     sys.setswitchinterval(2e-4)
+    # Every message passes from zenoh's threads through a pump thread to the writer: two arenas share their holes
+    # (with one per thread the soak's resident size swung by 16 MB).
+    limit_arenas(2)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -33,7 +33,7 @@ FIFO_CAPACITY = 1 << 17
 """Samples zenoh holds for the writer (about 25 s of a full-speed lockstep session) before it pushes back."""
 ACTIONS = ("start", "stop", "split", "status")
 GAP_EVENT_PERIOD_S = 1.0
-TRIM_PERIOD_S = 5.0
+TRIM_PERIOD_S = 1.0
 """How often the writer hands freed heap memory back to the kernel when it has caught up (see common.memory):
 bursts then leave no lasting resident size behind them."""
 log = logging.getLogger("recorder")
