@@ -17,15 +17,20 @@ _trim: Callable[[int], int] | None = None
 _looked = False
 
 
+def _libc_function(name: str):
+    """``name`` from the C library, or None where it has none (musl, macOS: not glibc). A CDLL call releases the GIL."""
+    library = ctypes.util.find_library("c")
+    try:
+        return getattr(ctypes.CDLL(library), name) if library else None
+    except (OSError, AttributeError):
+        return None
+
+
 def _malloc_trim() -> Callable[[int], int] | None:
     global _trim, _looked
     if not _looked:
         _looked = True
-        name = ctypes.util.find_library("c")
-        try:
-            function = ctypes.CDLL(name).malloc_trim if name else None  # a CDLL call releases the GIL
-        except (OSError, AttributeError):  # not glibc (musl, macOS): nothing to trim this way
-            function = None
+        function = _libc_function("malloc_trim")
         if function is not None:
             function.argtypes, function.restype = [ctypes.c_size_t], ctypes.c_int
         _trim = function
@@ -49,11 +54,7 @@ def limit_arenas(count: int) -> bool:
     Each thread that allocates gets an arena of its own, up to eight per core, and memory one thread frees stays in
     that arena's holes: a process whose receive threads, pump threads and writer pass every message along keeps a
     high-water mark in each. Fewer arenas share their free space."""
-    name = ctypes.util.find_library("c")
-    try:
-        mallopt = ctypes.CDLL(name).mallopt if name else None
-    except (OSError, AttributeError):
-        return False
+    mallopt = _libc_function("mallopt")
     if mallopt is None:
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int

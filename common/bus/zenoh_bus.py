@@ -120,15 +120,11 @@ class _LatestSlot:
         self.callback = callback
         self._lock = threading.Lock()
         self._waiting: tuple[str, bytes] | None = None
-        self.replaced = 0
-        """Samples replaced by a newer one before the callback took them."""
 
     def offer(self, key: str, payload: bytes) -> bool:
         """Hold this sample; True when none was waiting (the dispatcher must then be told)."""
         with self._lock:
             empty = self._waiting is None
-            if not empty:
-                self.replaced += 1
             self._waiting = (key, payload)
             return empty
 
