@@ -700,3 +700,81 @@ def test_impctl_ft_arguments_and_rendering(capsys):
     assert "UNRELIABLE" in table and "bias from step 3" in table and "environment applies to the tool" in table
     assert [line.split()[-4] for line in table.splitlines()[2:6]] == ["5.000", "-5.000", "6.000", "1.000"]
     assert wrench_line(w).startswith("seq        7  base f [0.000 0.000 5.000] N") and "UNRELIABLE" in wrench_line(w)
+
+
+def _random_states(rng: np.random.Generator, count: int, near_singular: bool) -> list[RobotState]:
+    """A sequence of random states: q near the working pose (or with the elbow almost straight), random speeds and
+    torques, 1 ms apart with one 0.2 s gap (the momentum balance restarts) and a few uneven intervals."""
+    pose = Pose([0.5, 0.0, 0.5], [1.0, 0.0, 0.0, 0.0])
+    states, stamp_ns = [], 0
+    for k in range(1, count + 1):
+        q = np.array(WORKING_POSE_RAD) + rng.normal(0.0, 0.3, 7)
+        if near_singular:
+            q[3] = rng.normal(0.0, 1e-3)
+            q[5] = rng.normal(0.0, 1e-3)
+        stamp_ns += 200_000_000 if k == count // 2 else int(rng.choice([1_000_000, 1_000_000, 1_000_000, 700_000, 2_000_000]))
+        states.append(RobotState(seq=k, stamp_ns=stamp_ns, q_rad=q.tolist(), dq_rad_s=rng.normal(0.0, 0.5, 7).tolist(),
+                                 tau_measured_nm=rng.normal(0.0, 20.0, 7).tolist(), tau_commanded_nm=[0.0] * 7,
+                                 tau_external_nm=rng.normal(0.0, 5.0, 7).tolist(), pose_flange_base=pose,
+                                 pose_tool_base=pose))
+    return states
+
+
+FAST_CASES = {
+    "observer": {},
+    "observer, deadbands, no filter": dict(deadband_force_n=2.0, deadband_torque_nm=0.3, filter_force_s=0.0),
+    "robot torques, observer beside": dict(torque_source="robot", filter_torque_s=0.05),
+    "robot torques alone": dict(torque_source="robot", observer_beside_robot=False, deadband_force_n=1.0),
+}
+
+
+@pytest.mark.parametrize("near_singular", [False, True], ids=["regular", "near singular"])
+@pytest.mark.parametrize("case", list(FAST_CASES))
+def test_the_compiled_step_equals_the_reference_step(case, near_singular):
+    """``FtEstimator`` with its compiled step against its readable one, on the same states and inputs (a bias
+    window, a gap, a cleared bias): every number of every estimate to 1e-12 of its scale, every flag the same."""
+    from services.ft_estimator import kernel
+
+    assert kernel.COMPILED
+    params = FtParams(**FAST_CASES[case])
+    states = _random_states(np.random.default_rng(7 if near_singular else 3), 400, near_singular)
+    fast, reference = FtEstimator(PIN, params, fast=True), FtEstimator(PIN, params, fast=False)
+    assert fast.fast and not reference.fast
+    for estimator in (fast, reference):
+        estimator.submit(FtZero(seq=40, window_s=0.02))
+        estimator.submit(FtZero(seq=300, clear=True))
+    compared, wrenches_fast, biases = 0, [], []
+    for state in states:
+        a, b = fast.step(state), reference.step(state)
+        assert [e.code for e in a.events] == [e.code for e in b.events]
+        wa, wb = msgspec.structs.asdict(a.wrench), msgspec.structs.asdict(b.wrench)
+        assert wa.keys() == wb.keys()
+        for name, va in wa.items():
+            vb = wb[name]
+            if isinstance(va, list):
+                scale = max(1.0, float(np.max(np.abs(vb))))
+                np.testing.assert_allclose(va, vb, rtol=0, atol=1e-12 * scale, err_msg=f"{name} at seq {state.seq}")
+                compared += len(va)
+            elif isinstance(va, float):
+                assert va == pytest.approx(vb, rel=1e-12, abs=1e-12), f"{name} at seq {state.seq}"
+                compared += 1
+            else:
+                assert va == vb, f"{name} at seq {state.seq}"
+        wrenches_fast.append(a.wrench.wrench_tool_base)
+        biases.append((a.wrench.bias_seq, any(a.wrench.bias_tool_base)))
+    assert compared >= 400 * 30
+    # Taken over 0.02 s from seq 41 (the intervals vary: up to 29 states), cleared at the first state after 300.
+    assert any(41 < seq <= 70 and nonzero for seq, nonzero in biases) and biases[-1] == (301, False)
+    # The comparison can fail: the reference with a 5 ms longer force filter differs.
+    other = FtEstimator(PIN, msgspec.structs.replace(params, filter_force_s=params.filter_force_s + 0.005), fast=False)
+    differences = [np.subtract(other.step(s).wrench.wrench_tool_base, w) for s, w in zip(states, wrenches_fast, strict=True)]
+    assert np.abs(differences).max() > 1e-6
+
+
+def test_asking_for_the_compiled_step_without_numba_is_an_error(monkeypatch):
+    from services.ft_estimator import core, kernel
+
+    monkeypatch.setattr(kernel, "COMPILED", False)
+    with pytest.raises(RuntimeError, match="needs numba"):
+        core.FtEstimator(PIN, fast=True)
+    assert not core.FtEstimator(PIN).fast  # the default falls back to the reference, and says so by ``fast``

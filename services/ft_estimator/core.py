@@ -18,6 +18,7 @@ Sign: the wrench the environment applies to the tool (``common.messages``, conve
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import msgspec
 import numpy as np
@@ -28,8 +29,9 @@ from common.codec import InvalidMessage, check_finite
 from common.config import FtParams
 from common.messages import Event, FtWrench, FtZero, RobotState
 from common.robot_model import TCP_SITE
+from services.ft_estimator import kernel
 from services.ft_estimator.filters import LowPass, deadband
-from services.ft_estimator.mapping import wrench_from_torques_fast
+from services.ft_estimator.mapping import CONDITION_CAP, wrench_from_torques_fast
 from services.ft_estimator.observer import MomentumObserver
 
 SOURCE = "ft_estimator"
@@ -47,6 +49,21 @@ class Rejected(ValueError):
 class FtStepResult:
     wrench: FtWrench
     events: list[Event] = field(default_factory=list)
+
+
+class _Estimate(NamedTuple):
+    """One step's numbers, as the message carries them (lists of floats)."""
+
+    wrench_raw: list
+    wrench_base: list
+    wrench_tool: list
+    tau_external: list
+    tau_observer: list | None
+    sigma_min: float
+    sigma_max: float
+    damping: float
+    residual: float
+    non_finite: bool
 
 
 @dataclass
@@ -77,7 +94,12 @@ def validate_zero(request: FtZero, warnings: list[str]) -> FtZero:
 class FtEstimator:
     """``submit`` bias resets, ``step`` on every robot state, in order."""
 
-    def __init__(self, pin_model, params: FtParams | None = None) -> None:
+    def __init__(self, pin_model, params: FtParams | None = None, fast: bool | None = None) -> None:
+        """``fast``: the compiled step (``kernel.estimate``; the default where numba is installed) or the readable
+        reference (``False``); asking for the compiled step without numba is an error, never a silent fallback."""
+        if fast and not kernel.COMPILED:
+            raise RuntimeError("the compiled FT estimator step needs numba, which is not installed")
+        self.fast = kernel.COMPILED if fast is None else fast
         self.model = pin_model
         self.data = pin_model.createData()
         self.frame_id = pin_model.getFrameId(TCP_SITE)
@@ -88,6 +110,14 @@ class FtEstimator:
         self._observer_runs = p.torque_source == "observer" or p.observer_beside_robot
         self.observer = MomentumObserver(pin_model.nv)
         self.filter = LowPass(6)
+        # The compiled step's state and settings (see kernel.py for the layouts).
+        self._work = np.zeros((kernel.WORK_ROWS, max(pin_model.nv, 6)))
+        self._out = np.zeros(kernel.out_size(pin_model.nv))
+        self._kernel_params = np.array([p.observer_gain_1_s, p.damping_sigma_start, p.damping_max, p.deadband_force_n,
+                                        p.deadband_torque_nm, p.torque_source == "robot", self._observer_runs,
+                                        p.filter_force_s, p.filter_torque_s], dtype=float)
+        self._no_dynamics = (np.zeros((pin_model.nv, pin_model.nv)), np.zeros((pin_model.nv, pin_model.nv)),
+                             np.zeros(pin_model.nv))
         self._pending: list[FtZero] = []
         self.reset()
 
@@ -95,6 +125,7 @@ class FtEstimator:
         """Start afresh (a restarted gateway): observer, filter, bias and timing."""
         self.observer.reset()
         self.filter.reset()
+        self._work[:] = 0.0
         self.bias_tool_base = np.zeros(6)
         self.bias_seq = 0
         self._zero: _ZeroWindow | None = None
@@ -136,6 +167,8 @@ class FtEstimator:
     def _set_bias(self, bias: np.ndarray, state: RobotState, events: list[Event], what: str) -> None:
         # The filter holds (raw - old bias): shift it so the output takes the new bias at once, without a ramp.
         self.filter.value += self.bias_tool_base - bias
+        self._work[kernel.W_FILTER, :6] += self.bias_tool_base - bias
+        self._work[kernel.W_BIAS, :6] = bias
         self.bias_tool_base = bias
         self.bias_seq = state.seq
         f, t = bias[:3], bias[3:]
@@ -155,6 +188,79 @@ class FtEstimator:
             self._set_bias(z.total / z.count, state, events, f"bias taken over {z.count} steps")
             self._zero = None
 
+    def _reanchor(self) -> None:
+        """Keep the estimate, restart the momentum balance (after a gap in the states)."""
+        self.observer.reanchor()
+        self._work[kernel.W_FLAGS, 0] = 0.0
+
+    def _dynamics(self, state: RobotState) -> tuple:
+        """Pinocchio's terms at ``state``: M (upper triangle), C, g (zeros when the observer is off), the TCP's
+        Jacobian (LOCAL_WORLD_ALIGNED: base axes, so ``J^T F`` takes F about the TCP) and R_base_tool."""
+        model, data = self.model, self.data
+        q = np.asarray(state.q_rad, dtype=float)
+        if self._observer_runs:
+            dq = np.asarray(state.dq_rad_s, dtype=float)
+            # The Coriolis pass also leaves the joint placements and Jacobians (what the frame Jacobian needs).
+            C = pin.computeCoriolisMatrix(model, data, q, dq)
+            pin.updateFramePlacement(model, data, self.frame_id)
+            J = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
+            R = data.oMf[self.frame_id].rotation.copy()
+            M = pin.crba(model, data, q)
+            g = pin.computeGeneralizedGravity(model, data, q)
+            return M, C, g, J, R
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacement(model, data, self.frame_id)
+        J = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
+        return (*self._no_dynamics, J, data.oMf[self.frame_id].rotation.copy())
+
+    def _estimate_reference(self, state: RobotState, dt: float, events: list[Event]) -> _Estimate:
+        """The readable formulation: observer, mapping and output filters one after the other, in NumPy."""
+        p = self.params
+        M, C, g, J, R_base_tool = self._dynamics(state)
+        tau_observer = None
+        if self._observer_runs:
+            M = M.copy()
+            M[self._lower] = M.T[self._lower]  # Pinocchio fills the upper triangle: mirror it
+            dq = np.asarray(state.dq_rad_s, dtype=float)
+            beta = g - C.T @ dq
+            tau_observer = self.observer.update(M @ dq, beta, np.asarray(state.tau_measured_nm, dtype=float),
+                                                dt, p.observer_gain_1_s).copy()
+        tau_ext = np.asarray(state.tau_external_nm, dtype=float) if p.torque_source == "robot" else tau_observer
+        mapped = wrench_from_torques_fast(J, tau_ext, p.damping_sigma_start, p.damping_max)
+        raw = mapped.wrench
+        non_finite = not np.isfinite(raw).all()
+        if non_finite:
+            self.observer.reset()
+            self.filter.reset()
+            raw = np.zeros(6)
+        self._zero_step(raw, state, events)
+        filtered = self.filter.step(raw - self.bias_tool_base, self._time_constants_s, dt)
+        force = deadband(filtered[:3], p.deadband_force_n)
+        torque = deadband(filtered[3:], p.deadband_torque_nm)
+        # Same point (the TCP), other axes: only the rotation changes.
+        force_tool, torque_tool = R_base_tool.T @ force, R_base_tool.T @ torque
+        return _Estimate(raw.tolist(), [*force.tolist(), *torque.tolist()], [*force_tool.tolist(), *torque_tool.tolist()],
+                         tau_ext.tolist(), None if tau_observer is None else tau_observer.tolist(),
+                         mapped.sigma_min, mapped.sigma_max,
+                         mapped.damping, mapped.tau_residual_nm, non_finite)
+
+    def _estimate_fast(self, state: RobotState, dt: float, events: list[Event]) -> _Estimate:
+        """The same step as ``_estimate_reference`` by one compiled kernel (tests hold the two together)."""
+        M, C, g, J, R_base_tool = self._dynamics(state)
+        x = np.array((dt, *state.dq_rad_s, *state.tau_measured_nm, *state.tau_external_nm), dtype=float)
+        out, work, params = self._out, self._work, self._kernel_params
+        zeroing = self._zero is not None
+        kernel.estimate(M, C, g, J, R_base_tool, x, params, work, out, not zeroing)
+        if zeroing:  # the window sums the raw wrench before the output filter takes the (maybe new) bias off
+            self._zero_step(out[:6].copy(), state, events)
+            kernel.condition_output(R_base_tool, x, params, work, out)
+        v = out.tolist()
+        n = self.model.nv
+        o = kernel.O_TAU_EXT
+        tail = v[o + 2 * n:]
+        return _Estimate(v[0:6], v[6:12], v[12:18], v[o:o + n], v[o + n:o + 2 * n] if self._observer_runs else None,
+                         tail[0], tail[1], tail[2], tail[3], tail[4] != 0.0)
+
     # -- the estimation step --------------------------------------------------------------------
 
     def step(self, state: RobotState) -> FtStepResult:
@@ -166,7 +272,8 @@ class FtEstimator:
             self.reset()  # the robot's clock went back: a restarted gateway
             events.append(Event(level="info", code="ft_restarted", seq=state.seq, stamp_ns=state.stamp_ns,
                                 source=SOURCE, message="robot state went back in time: estimator restarted"))
-        self._apply_pending(state, events)
+        if self._pending:
+            self._apply_pending(state, events)
         p = self.params
 
         if self._last_stamp_ns is None:
@@ -174,86 +281,56 @@ class FtEstimator:
         else:
             dt = (state.stamp_ns - self._last_stamp_ns) * 1e-9
             if dt > MAX_GAP_S or dt <= 0.0:
-                self.observer.reanchor()
+                self._reanchor()
                 events.append(Event(level="warning", code="ft_gap", seq=state.seq, stamp_ns=state.stamp_ns, source=SOURCE,
                                     message=f"{dt * 1e3:.1f} ms between robot states: momentum balance restarted"))
                 dt = state.sample_time_s
         self._last_seq, self._last_stamp_ns = state.seq, state.stamp_ns
 
-        q = np.asarray(state.q_rad, dtype=float)
-        dq = np.asarray(state.dq_rad_s, dtype=float)
-        model, data = self.model, self.data
-        # M (upper triangle), g and the joint Jacobians in one pass, then the TCP frame.
-        pin.computeAllTerms(model, data, q, dq)
-        pin.updateFramePlacement(model, data, self.frame_id)
-        # LOCAL_WORLD_ALIGNED: the TCP's twist with base axes, so J^T F takes F about the TCP in base axes.
-        J = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
-        R_base_tool = data.oMf[self.frame_id].rotation.copy()
-
-        tau_observer = None
+        est = self._estimate_fast(state, dt, events) if self.fast else self._estimate_reference(state, dt, events)
         if self._observer_runs:
-            M = data.M  # Pinocchio fills the upper triangle: mirror it (in place, refilled every call)
-            M[self._lower] = M.T[self._lower]
-            # computeAllTerms leaves data.C alone: the Coriolis matrix (with Mdot = C + C^T) is its own pass.
-            C = pin.computeCoriolisMatrix(model, data, q, dq)
-            beta = data.g - C.T @ dq
-            tau_observer = self.observer.update(M @ dq, beta, np.asarray(state.tau_measured_nm, dtype=float),
-                                                dt, p.observer_gain_1_s).copy()
             self._observed_s += dt
-        if p.torque_source == "robot":
-            tau_ext = np.asarray(state.tau_external_nm, dtype=float)
-            warmed = True
-        else:
-            tau_ext = tau_observer
-            warmed = self._observed_s >= WARMUP_TIME_CONSTANTS / p.observer_gain_1_s
-
-        mapped = wrench_from_torques_fast(J, tau_ext, p.damping_sigma_start, p.damping_max)
-        raw = mapped.wrench
-        if not np.all(np.isfinite(raw)):
-            # Cannot happen with finite inputs; if it ever does, never publish it and start the observer afresh.
-            self.observer.reset()
-            self.filter.reset()
+        if est.non_finite:
+            # Cannot happen with finite inputs; if it ever does, it is never published and the observer starts afresh.
             self._observed_s = 0.0
             events.append(Event(level="error", code="non_finite_estimate", seq=state.seq, stamp_ns=state.stamp_ns,
                                 source=SOURCE, message="the estimate was not finite: observer restarted"))
-            raw = np.zeros(6)
-        self._zero_step(raw, state, events)
-        filtered = self.filter.step(raw - self.bias_tool_base, self._time_constants_s, dt)
-        force = deadband(filtered[:3], p.deadband_force_n)
-        torque = deadband(filtered[3:], p.deadband_torque_nm)
-        # Same point (the TCP), other axes: only the rotation changes.
-        force_tool, torque_tool = R_base_tool.T @ force, R_base_tool.T @ torque
+        if p.torque_source == "robot":
+            warmed = True
+        else:
+            warmed = self._observed_s >= WARMUP_TIME_CONSTANTS / p.observer_gain_1_s
+        sigma_min, sigma_max = est.sigma_min, est.sigma_max
+        condition = CONDITION_CAP if sigma_min * CONDITION_CAP <= sigma_max else sigma_max / sigma_min
 
-        singular = mapped.condition_number > p.condition_max
+        singular = condition > p.condition_max
         if singular != self._singular:
             self._singular = singular
             if singular:
                 events.append(Event(level="warning", code="ft_unreliable", seq=state.seq, stamp_ns=state.stamp_ns,
-                                    source=SOURCE, message=f"Jacobian condition {mapped.condition_number:.3g} above "
+                                    source=SOURCE, message=f"Jacobian condition {condition:.3g} above "
                                     f"{p.condition_max:g} (near a singularity): the wrench estimate is unreliable"))
             else:
                 events.append(Event(level="info", code="ft_reliable", seq=state.seq, stamp_ns=state.stamp_ns,
-                                    source=SOURCE, message=f"Jacobian condition {mapped.condition_number:.3g} back "
+                                    source=SOURCE, message=f"Jacobian condition {condition:.3g} back "
                                     f"below {p.condition_max:g}: the wrench estimate is reliable again"))
 
         wrench = FtWrench(
             seq=state.seq,
             stamp_ns=state.stamp_ns,
             source=SOURCE,
-            wrench_tool_base=[*force.tolist(), *torque.tolist()],
-            wrench_tool_tool=[*force_tool.tolist(), *torque_tool.tolist()],
-            wrench_raw_tool_base=raw.tolist(),
+            wrench_tool_base=est.wrench_base,
+            wrench_tool_tool=est.wrench_tool,
+            wrench_raw_tool_base=est.wrench_raw,
             bias_tool_base=self.bias_tool_base.tolist(),
             bias_seq=self.bias_seq,
             zeroing=self._zero is not None,
-            tau_external_nm=tau_ext.tolist(),
+            tau_external_nm=est.tau_external,
             torque_source=p.torque_source,
-            tau_external_observer_nm=tau_observer.tolist() if p.torque_source == "robot" and tau_observer is not None
-            else None,
-            tau_residual_nm=mapped.tau_residual_nm,
-            condition_number=mapped.condition_number,
-            sigma_min=mapped.sigma_min,
-            damping=mapped.damping,
+            tau_external_observer_nm=est.tau_observer if p.torque_source == "robot" else None,
+            tau_residual_nm=est.residual,
+            condition_number=condition,
+            sigma_min=sigma_min,
+            damping=est.damping,
             reliable=warmed and not singular,
         )
         self._last_result = FtStepResult(wrench, events)

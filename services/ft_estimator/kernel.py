@@ -100,3 +100,118 @@ def damped_wrench(J, tau, sigma_start, damping_max, out):
     out[7] = sigma_max
     out[8] = lam
     out[9] = math.sqrt(residual)
+
+
+# -- the whole numeric step as one kernel ----------------------------------------------------------------------
+
+#: ``work`` rows (n = nv columns): the observer's last momentum and beta, its estimate, the filter's value
+#: (6 used), the bias (6 used), and flags [momentum balance anchored, filter started].
+W_P, W_BETA, W_TAU_OBS, W_FILTER, W_BIAS, W_FLAGS = range(6)
+WORK_ROWS = 6
+#: ``params``: observer gain K [1/s], sigma_start, damping_max, deadband force [N], deadband torque [N m],
+#: torque from the robot (1) or the observer (0), observer runs (1/0), filter time constants force, torque [s].
+P_GAIN, P_SIGMA_START, P_DAMPING_MAX, P_DB_FORCE, P_DB_TORQUE, P_USE_ROBOT, P_OBSERVER, P_T_FORCE, P_T_TORQUE = range(9)
+PARAMS_SIZE = 9
+#: ``x``: dt [s], then dq, tau_measured and tau_external (robot) with nv entries each.
+#: ``out`` (nv = 7): raw wrench, wrench (filtered, base axes), wrench (tool axes), tau_ext, tau_observer,
+#: sigma_min, sigma_max, lambda, residual norm, non-finite flag.
+O_RAW, O_BASE, O_TOOL, O_TAU_EXT = 0, 6, 12, 18
+
+
+def out_size(nv: int) -> int:
+    return 18 + 2 * nv + 5
+
+
+@jit
+def _deadband_into(src, start, width, dst):
+    norm = math.sqrt(src[start] ** 2 + src[start + 1] ** 2 + src[start + 2] ** 2)
+    scale = 1.0
+    if width > 0.0 and norm < 2.0 * width:
+        scale = 0.0 if norm <= width else 2.0 * (norm - width) / norm
+    for i in range(3):
+        dst[start + i] = src[start + i] * scale
+
+
+@jit
+def condition_output(R, x, params, work, out):
+    """Filter ``out``'s raw wrench minus the bias, apply the deadbands, and turn it into tool axes (``out``)."""
+    dt = x[0]
+    target = np.empty(6)
+    for i in range(6):
+        target[i] = out[O_RAW + i] - work[W_BIAS, i]
+    if work[W_FLAGS, 1] == 0.0:
+        for i in range(6):
+            work[W_FILTER, i] = target[i]
+        work[W_FLAGS, 1] = 1.0
+    else:
+        for i in range(6):
+            T = params[P_T_FORCE] if i < 3 else params[P_T_TORQUE]
+            blend = -math.expm1(-max(dt, 0.0) / T) if T > 0.0 else 1.0
+            work[W_FILTER, i] += blend * (target[i] - work[W_FILTER, i])
+    filtered = work[W_FILTER, :6]
+    base = out[O_BASE:O_BASE + 6]
+    _deadband_into(filtered, 0, params[P_DB_FORCE], base)
+    _deadband_into(filtered, 3, params[P_DB_TORQUE], base)
+    for part in (0, 3):  # force, then torque: the same point, so only the axes change (R^T v)
+        for i in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += R[k, i] * base[part + k]
+            out[O_TOOL + part + i] = acc
+
+
+@jit
+def estimate(M, C, g, J, R, x, params, work, out, condition):
+    """One estimation step (``core.FtEstimator.step``'s numeric part) into ``out``; ``condition`` runs
+    ``condition_output`` too (the caller runs it later when a bias window needs the raw wrench first)."""
+    n = J.shape[1]
+    dt = x[0]
+    dq = x[1:1 + n]
+    tau_measured = x[1 + n:1 + 2 * n]
+    tau_robot = x[1 + 2 * n:1 + 3 * n]
+    if params[P_OBSERVER] != 0.0:
+        # p = M dq (M: upper triangle filled) and beta = g - C^T dq at this state.
+        momentum = np.empty(n)
+        beta = np.empty(n)
+        for i in range(n):
+            acc = 0.0
+            cdq = 0.0
+            for k in range(n):
+                acc += (M[i, k] if k >= i else M[k, i]) * dq[k]
+                cdq += C[k, i] * dq[k]
+            momentum[i] = acc
+            beta[i] = g[i] - cdq
+        if work[W_FLAGS, 0] != 0.0 and dt > 0.0:
+            blend = -math.expm1(-params[P_GAIN] * dt)
+            for i in range(n):
+                residual = (momentum[i] - work[W_P, i]) / dt - tau_measured[i] + work[W_BETA, i]
+                work[W_TAU_OBS, i] += blend * (residual - work[W_TAU_OBS, i])
+        for i in range(n):
+            work[W_P, i] = momentum[i]
+            work[W_BETA, i] = beta[i]
+        work[W_FLAGS, 0] = 1.0
+    tau_ext = tau_robot if params[P_USE_ROBOT] != 0.0 else work[W_TAU_OBS]
+    mapped = np.empty(OUT_SIZE)
+    damped_wrench(J, tau_ext, params[P_SIGMA_START], params[P_DAMPING_MAX], mapped)
+    finite = True
+    for i in range(6):
+        if not math.isfinite(mapped[i]):
+            finite = False
+    o_obs = O_TAU_EXT + n
+    o_tail = o_obs + n
+    for i in range(n):
+        out[O_TAU_EXT + i] = tau_ext[i]
+        out[o_obs + i] = work[W_TAU_OBS, i]
+    out[o_tail:o_tail + 4] = mapped[6:]
+    out[o_tail + 4] = 0.0
+    if finite:
+        out[O_RAW:O_RAW + 6] = mapped[:6]
+    else:  # never published: the observer and the filter start afresh (the caller restarts its warm-up)
+        out[O_RAW:O_RAW + 6] = 0.0
+        out[o_tail + 4] = 1.0
+        work[W_TAU_OBS, :] = 0.0
+        work[W_FLAGS, 0] = 0.0
+        work[W_FILTER, :] = 0.0
+        work[W_FLAGS, 1] = 0.0
+    if condition:
+        condition_output(R, x, params, work, out)

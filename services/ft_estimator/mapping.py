@@ -34,6 +34,7 @@ class Mapped:
     """(force [N], torque [N m]) at the TCP, base axes."""
     condition_number: float
     sigma_min: float
+    sigma_max: float
     damping: float
     tau_residual_nm: float
     """Norm of ``tau_ext - J^T F``: what no wrench at the TCP explains."""
@@ -62,7 +63,7 @@ def wrench_from_torques(J: np.ndarray, tau_nm: np.ndarray, sigma_start: float, d
     condition = CONDITION_CAP if sigma_min * CONDITION_CAP <= sigma_max else sigma_max / sigma_min
     r = tau_nm - J.T @ wrench
     residual = math.sqrt(float(r @ r))  # np.linalg.norm's value, without its per-call overhead
-    return Mapped(wrench, float(condition), sigma_min, lam, residual)
+    return Mapped(wrench, float(condition), sigma_min, sigma_max, lam, residual)
 
 
 def wrench_from_torques_fast(J: np.ndarray, tau_nm: np.ndarray, sigma_start: float, damping_max: float) -> Mapped:
@@ -73,4 +74,4 @@ def wrench_from_torques_fast(J: np.ndarray, tau_nm: np.ndarray, sigma_start: flo
     kernel.damped_wrench(J, tau_nm, sigma_start, damping_max, out)
     sigma_min, sigma_max, lam, residual = out[6:].tolist()
     condition = CONDITION_CAP if sigma_min * CONDITION_CAP <= sigma_max else sigma_max / sigma_min
-    return Mapped(out[:6], condition, sigma_min, lam, residual)
+    return Mapped(out[:6], condition, sigma_min, sigma_max, lam, residual)
