@@ -47,6 +47,9 @@ class SimOptions:
     timestep_s: float = 0.001
     joint_damping_nm_s_rad: float = 0.0
     joint_frictionloss_nm: float = 0.0
+    gravity_compensation: bool = False
+    """The robot's own gravity compensation, as MuJoCo's: g(q) of the arm and everything it carries (``gravcomp``),
+    added to the joints' actuator torque (``actgravcomp``), where the sum is clamped at the torque limits."""
 
 
 def _spec(path: Path, tool: ToolConfig) -> mujoco.MjSpec:
@@ -79,10 +82,17 @@ def load_mujoco(tool: ToolConfig | None = None, options: SimOptions | None = Non
     if options.scene in PEG_SCENES:  # the peg tool: attached to the tool body, in the simulated plant only
         peg = mujoco.MjSpec.from_file(str(PEG_TOOL_XML))
         spec.body(TOOL_BODY).add_frame().attach_body(peg.body("body"), "peg_", "")
-    for name in JOINT_NAMES:
+    for name, limit_nm in zip(JOINT_NAMES, TORQUE_LIMIT_NM, strict=True):
         joint = spec.joint(name)
         joint.damping = [options.joint_damping_nm_s_rad, 0.0, 0.0]  # MuJoCo 4: polynomial coefficients
         joint.frictionloss = options.joint_frictionloss_nm
+        # The joint's total actuator torque (the motor's plus any gravity compensation) within the drive's limit.
+        joint.actgravcomp = True
+        joint.actfrclimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        joint.actfrcrange = [-float(limit_nm), float(limit_nm)]
+    if options.gravity_compensation:
+        for body in [spec.body(LINK_NAMES[0]), *spec.body(LINK_NAMES[0]).find_all(mujoco.mjtObj.mjOBJ_BODY)]:
+            body.gravcomp = 1.0
     spec.option.timestep = options.timestep_s
     try:
         return spec.compile()

@@ -4,6 +4,14 @@ Like the iiwa in torque mode, it compensates gravity itself (switchable), adds t
 torque, and clamps the sum to the joint torque limits. One ``step`` is one control period, made of
 ``physics_substeps`` MuJoCo steps with the torque held. External torques and the wrench on the tool
 are ground truth from the applied perturbation and the contacts.
+
+The gravity compensation is MuJoCo's own (``body_gravcomp`` on every body the arm carries, routed through the
+joints' actuators by ``jnt_actgravcomp``, so the sum is clamped by ``jnt_actfrcrange`` at the torque limits): it is
+g(q) at the start of each physics step, as the robot's, at no extra pass. Each step ends with ``mj_step1`` at the
+new state (kinematics, contacts, passive forces) and the next one starts with ``mj_step2`` (actuation, constraint
+solve, integration): the same computation as ``mj_step`` followed by ``mj_forward``, without doing the position
+and velocity stages twice. Only with a contact does the step finish the forward pass at the new state, for the
+contact forces of the ground truth.
 """
 
 from __future__ import annotations
@@ -49,6 +57,8 @@ class SimRobot:
     #: The applied wrench while no perturbation acts (never written to: a new array replaces it).
     _NO_WRENCH = np.zeros(6)
     _NO_WRENCH.flags.writeable = False
+    _NO_TORQUE = np.zeros(7)
+    _NO_TORQUE.flags.writeable = False
 
     def __init__(self, config: GatewayConfig | None = None, tool: ToolConfig | None = None) -> None:
         self.config = config or GatewayConfig()
@@ -61,21 +71,23 @@ class SimRobot:
                 timestep_s=period_s / self.config.physics_substeps,
                 joint_damping_nm_s_rad=self.config.joint_damping_nm_s_rad,
                 joint_frictionloss_nm=self.config.joint_frictionloss_nm,
+                gravity_compensation=self.config.gravity_compensation,
             ),
         )
+        self.gravity_compensation = self.config.gravity_compensation
         self.data = mujoco.MjData(self.model)
-        self._scratch = mujoco.MjData(self.model)  # gravity evaluation at zero velocity
+        self._scratch = mujoco.MjData(self.model)  # gravity evaluation at zero velocity, when MuJoCo's is off
         self._scratch.qvel[:] = 0.0
         self._gravity_nv = np.zeros(self.model.nv)
         self._torque_lower_nm = -TORQUE_LIMIT_NM
         self._quat = np.empty(4)
         self.qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
         self.vadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
+        self._tau_applied_nm = np.zeros(7)
         self.tcp_site = self.model.site(TCP_SITE).id
         self.flange_site = self.model.site(FLANGE_SITE).id
         self.tool_body = self.model.body(TOOL_BODY).id
         self._robot_bodies = {self.model.body(n).id for n in (*LINK_NAMES, TOOL_BODY)}
-        self.gravity_compensation = self.config.gravity_compensation
         self.friction = joint_friction(self.config.joint_friction, self.model, self.vadr)
         self.delay = command_delay(self.config.command_delay)
         self.seq = 0
@@ -94,9 +106,12 @@ class SimRobot:
     def reset(self, q_rad: np.ndarray) -> None:
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self.qadr] = q_rad
-        mujoco.mj_forward(self.model, self.data)
+        if self.friction:
+            self.friction.update(self.data.qvel[self.vadr])
+        mujoco.mj_forward(self.model, self.data)  # everything at the new state, mj_step1's part included
         self.seq = 0
         self.tau_commanded[:] = 0.0
+        self._tau_applied_nm = self.data.qfrc_actuator[self.vadr]
         self._update_truth()
 
     @property
@@ -113,6 +128,8 @@ class SimRobot:
 
     def gravity_torque(self) -> np.ndarray:
         """g(q) [N m] of the model, as the robot's own gravity compensation computes it."""
+        if self.gravity_compensation:
+            return self.data.qfrc_gravcomp[self.vadr]  # MuJoCo's, at the current state (mj_step1 computed it)
         s = self._scratch  # its velocities stay zero: rne without acceleration is then g(q) alone
         s.qpos[:] = self.data.qpos
         mujoco.mj_kinematics(self.model, s)
@@ -203,21 +220,29 @@ class SimRobot:
         self.tau_commanded[:] = tau
         if self._pending_perturbations:
             self._start_pending_perturbations()
+        d, m = self.data, self.model
+        # ctrlrange is the torque limit, and MuJoCo clamps the sum with its gravity compensation (jnt_actfrcrange).
+        d.ctrl[:] = tau
         for _ in range(self.config.physics_substeps):
-            total = tau + (self.gravity_torque() if self.gravity_compensation else 0.0)
-            # ctrlrange is the torque limit: MuJoCo clamps the sum of gravity compensation and overlay.
-            self.data.ctrl[:] = total
             self._apply_perturbation()
+            mujoco.mj_step2(m, d)  # forces at the state mj_step1 prepared, then the integration
+            self._tau_applied_nm = d.qfrc_actuator[self.vadr]  # what the drives applied over this physics step
             if self.friction:
-                self.friction.update(self.data.qvel[self.vadr])
-            mujoco.mj_step(self.model, self.data)
+                self.friction.update(d.qvel[self.vadr])  # the loss enters the constraints mj_step1 builds
+            mujoco.mj_step1(m, d)  # kinematics, contacts and passive forces at the new state
         self.seq += 1
-        # Kinematics at the new state, so that state and truth describe the same instant.
-        mujoco.mj_forward(self.model, self.data)
+        if d.ncon:
+            # The contact forces at the new state, for the ground truth: mj_forward's remaining stages, with the
+            # actuator torque still the one just applied (what mj_forward would compute again from it).
+            mujoco.mj_fwdAcceleration(m, d)
+            mujoco.mj_fwdConstraint(m, d)
         self._update_truth()
 
     def _update_truth(self) -> None:
         d, m = self.data, self.model
+        if d.ncon == 0 and self._applied_tcp_base is self._NO_WRENCH:  # the usual step: nothing acts on the arm
+            self._tau_external, self._contact_tcp_base, self._contact_count = self._NO_TORQUE, self._NO_WRENCH, 0
+            return
         tau_ext = d.qfrc_applied[self.vadr]  # indexing by an array copies
         contact = np.zeros(6)
         count = 0
@@ -270,7 +295,7 @@ class SimRobot:
             source=SOURCE,
             q_rad=d.qpos[self.qadr].tolist(),
             dq_rad_s=d.qvel[self.vadr].tolist(),
-            tau_measured_nm=d.actuator_force.tolist(),
+            tau_measured_nm=self._tau_applied_nm.tolist(),
             tau_commanded_nm=self.tau_commanded.tolist(),
             tau_external_nm=self._tau_external.tolist(),
             pose_flange_base=self._pose(self.flange_site),
