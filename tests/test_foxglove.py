@@ -410,3 +410,76 @@ def test_impctl_up_refuses_a_taken_view_port_in_one_line(tmp_path):
     assert result.returncode == 1 and result.stderr.count("\n") == 1, result.stderr
     assert f"port {busy} on 127.0.0.1 is already in use (another Foxglove live view?)" in result.stderr
     assert "--no-foxglove" in result.stderr
+
+
+def test_the_view_takes_the_robots_traffic_only_while_a_viewer_watches(tmp_path):
+    """Over a real router: with no viewer the view's process is not subscribed (no sample reaches it); a viewer's
+    subscription to one channel starts the feed, its disconnect ends it."""
+    import asyncio
+    import threading
+
+    import websockets
+
+    from common.bus import ZenohBus
+    from common.config import BusConfig, StackConfig
+    from services.foxglove.node import FoxgloveNode
+    from tests.procs import Stack, free_port
+
+    stack = Stack(tmp_path)
+    stack.start("router")
+    producer = ZenohBus(BusConfig(endpoint=stack.endpoint), mode="client")
+    view_bus = ZenohBus(BusConfig(endpoint=stack.endpoint), mode="client")
+    node = FoxgloveNode(view_bus, StackConfig(), port=free_port(), timeout_s=0.5)
+    seen: list[str] = []
+    logged = node.on_sample
+    node.on_sample = lambda key, payload: (seen.append(key), logged(key, payload))
+    node.start()
+    put = producer.publisher("lab/iiwa/sim/truth")
+    stop = threading.Event()
+
+    def publish() -> None:
+        while not stop.is_set():
+            put(b'{"seq": 1}')
+            stop.wait(0.002)
+
+    publisher = threading.Thread(target=publish, daemon=True)
+    publisher.start()
+
+    async def watch() -> int:
+        async with websockets.connect(f"ws://127.0.0.1:{node.port}", subprotocols=["foxglove.sdk.v1"]) as ws:
+            channel = None
+            while channel is None:
+                op = json.loads(await ws.recv())
+                if op.get("op") == "advertise":
+                    channel = next((c["id"] for c in op["channels"] if c["topic"] == "lab/iiwa/sim/truth"), None)
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": channel}]}))
+            data, deadline = 0, time.monotonic() + 2.0
+            while time.monotonic() < deadline:
+                try:
+                    message = await asyncio.wait_for(ws.recv(), deadline - time.monotonic())
+                except TimeoutError:
+                    break
+                data += isinstance(message, bytes) and message[0] == 1
+            assert node.fed
+            return data
+
+    try:
+        time.sleep(1.0)
+        assert not node.fed and seen == []  # nobody watches: nothing arrives
+        received = asyncio.run(watch())
+        assert received > 100 and len(seen) > 100  # 2 s at up to 500 samples/s, through the feed to the viewer
+        deadline = time.monotonic() + 3.0
+        while node.fed and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert not node.fed  # the viewer left: the subscription is undeclared
+        time.sleep(0.3)
+        count = len(seen)
+        time.sleep(0.5)
+        assert len(seen) == count
+    finally:
+        stop.set()
+        publisher.join(5)
+        node.stop()
+        for bus in (producer, view_bus):
+            bus.close()
+        stack.stop()

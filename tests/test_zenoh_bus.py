@@ -90,3 +90,35 @@ def test_close_drops_the_backlog_and_no_callback_runs_after_it(tmp_path):
             if bus is not None:
                 bus.close()
         stack.stop()
+
+
+def test_a_subscription_for_a_while_gets_samples_until_it_ends_and_none_after(tmp_path):
+    stack = Stack(tmp_path)
+    producer = consumer = None
+    try:
+        producer, consumer = _sessions(stack)
+        seen: list[int] = []
+        put = producer.publisher(KEY, control=True)
+        end = consumer.subscription(KEY, lambda k, p: seen.append(int(p)))
+        time.sleep(0.5)  # the subscription reaches the router
+        for i in range(50):
+            put(str(i).encode())
+        assert _wait(lambda: len(seen) == 50, 5.0), len(seen)
+        end()
+        end()  # a second end is harmless
+        time.sleep(0.3)
+        for i in range(50, 100):
+            put(str(i).encode())
+        time.sleep(0.5)
+        assert seen == list(range(50))  # nothing after the end
+        # The session goes on: a new one sees the next samples, and close ends it as well.
+        again: list[int] = []
+        consumer.subscription(KEY, lambda k, p: again.append(int(p)))
+        time.sleep(0.5)
+        put(b"100")
+        assert _wait(lambda: again == [100], 5.0), again
+    finally:
+        for bus in (producer, consumer):
+            if bus is not None:
+                bus.close()
+        stack.stop()

@@ -11,6 +11,7 @@ import socket
 import ssl
 import threading
 import time
+from collections.abc import Callable
 
 import zenoh
 
@@ -196,6 +197,10 @@ class ZenohBus(Bus):
                   latest_only: bool = False) -> None:
         """``remote_only``: samples from other sessions only (this session's own puts are not seen).
         ``latest_only``: see ``Bus.subscribe``; the waiting sample keeps its place in the dispatch order."""
+        self._subscribe(key_expr, callback, remote_only=remote_only, latest_only=latest_only)
+
+    def _subscribe(self, key_expr: str, callback: Callback, *, remote_only: bool = False,
+                   latest_only: bool = False) -> zenoh.Subscriber:
         samples = self._samples
         if latest_only:
             slot = _LatestSlot(callback)
@@ -214,7 +219,34 @@ class ZenohBus(Bus):
                 self._dispatcher.start()
         origin = zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY
         handler = zenoh.handlers.Callback(on_sample, indirect=False)
-        self._declared.append(self.session.declare_subscriber(key_expr, handler, allowed_origin=origin))
+        subscriber = self.session.declare_subscriber(key_expr, handler, allowed_origin=origin)
+        self._declared.append(subscriber)
+        return subscriber
+
+    def subscription(self, key_expr: str, callback: Callback) -> Callable[[], None]:
+        """``subscribe`` for a while: the returned function undeclares it (after which no callback runs for it).
+        For observers that look now and then: between looks, nothing is sent to this session at all."""
+        ended = threading.Event()
+
+        def guarded(key: str, payload: bytes) -> None:
+            if not ended.is_set():  # samples already queued when it ended are dropped
+                callback(key, payload)
+
+        subscriber = self._subscribe(key_expr, guarded)
+
+        def end() -> None:
+            if ended.is_set():
+                return
+            ended.set()
+            with self._lock:
+                if subscriber in self._declared:
+                    self._declared.remove(subscriber)
+            try:
+                subscriber.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be closing already
+                pass
+
+        return end
 
     def _dispatch(self) -> None:
         while True:

@@ -3,11 +3,14 @@
 Subscribes to every key of the robot (``<ns>/<robot>/**``) and logs each payload as it came (JSON already)
 on the channel named after its key, stamped with its arrival time. On zenoh the samples wait in a ring
 buffer that zenoh fills without Python (``RING_CAPACITY``; when the view falls behind, the oldest are
-dropped): a viewer never holds a publisher of the control loop back. Robot states, controller statuses and
-wrench estimates also feed the ``ArmView`` core; a worker thread turns the newest state into the frame
-transforms, the wrench arrows and (when due, or when a viewer subscribes) the geometry, at ``rate_hz`` and
-only while a viewer subscribes to them. Inputs sent by a confirming get (``impctl``, scripts) are seen through
-the recorder's query tap (``services.recorder.taps``, ``TAPPED_INPUTS``) and logged on their key's channel.
+dropped): a viewer never holds a publisher of the control loop back. The zenoh subscription exists only
+while some viewer subscribes to some channel: with nobody watching, the robot's traffic (every key at the
+control rate) is not sent to this process at all, which on a small machine leaves that CPU to the stack.
+Robot states, controller statuses and wrench estimates also feed the ``ArmView`` core; a worker thread turns
+the newest state into the frame transforms, the wrench arrows and (when due, or when a viewer subscribes) the
+geometry, at ``rate_hz`` and only while a viewer subscribes to them. Inputs sent by a confirming get
+(``impctl``, scripts) are seen through the recorder's query tap (``services.recorder.taps``, ``TAPPED_INPUTS``)
+and logged on their key's channel.
 
 Foxglove parameters ``controller/<field>`` read the controller's effective config (a get on the read-only
 ``controller/effective_config``) and set it through the same confirming get ``impctl`` uses: a rejection or a
@@ -84,8 +87,12 @@ class _Listener(ServerListener):
         self.node = node
 
     def on_subscribe(self, client, channel) -> None:
+        self.node.watch(client.id, channel.id, True)
         if channel.topic == self.node.geometry_topic:
             self.node.view.resend_geometry()
+
+    def on_unsubscribe(self, client, channel) -> None:  # also called for each channel of a client that left
+        self.node.watch(client.id, channel.id, False)
 
     def on_get_parameters(self, client, param_names: list[str], request_id: str | None = None) -> list[Parameter]:
         return self.node.get_parameters(param_names)
@@ -135,14 +142,12 @@ class FoxgloveNode:
             raise FoxgloveError(f"cannot serve Foxglove on {host}:{port}: {exc} (choose another --port)") from None
         self.port = self.server.port
         self._ring = None
-        self._pump_thread: threading.Thread | None = None
-        session = getattr(bus, "session", None)
-        if session is not None:
-            import zenoh
-
-            self._ring = session.declare_subscriber(self.keys.all, zenoh.handlers.RingChannel(RING_CAPACITY))
-        else:
-            bus.subscribe(self.keys.all, self.on_sample)
+        self._pump_threads: list[threading.Thread] = []
+        self._watched: set[tuple[int, int]] = set()  # (client id, channel id) of every viewer's subscription
+        self._feed_lock = threading.Lock()
+        self._session = getattr(bus, "session", None)
+        if self._session is None:
+            bus.subscribe(self.keys.all, self.on_sample)  # a bus without undeclare (in-process): always fed
         # Confirmed inputs travel as gets: tap them (never answering) so the view shows them too.
         self._untaps = [tap_queries(bus, f"{self.prefix}/{key}", self.on_sample) for key in TAPPED_INPUTS]
         bus.declare_token(self.keys.alive(SOURCE))
@@ -165,9 +170,36 @@ class FoxgloveNode:
             if entry is not None:
                 self._derived[LOG_TOPIC].log(encode_json(entry), log_time=now)
 
-    def _pump(self) -> None:
+    def watch(self, client_id: int, channel_id: int, subscribed: bool) -> None:
+        """A viewer (un)subscribed a channel: the zenoh feed runs while anyone watches anything."""
+        with self._feed_lock:
+            (self._watched.add if subscribed else self._watched.discard)((client_id, channel_id))
+            wanted = bool(self._watched) and not self._stop.is_set() and self._session is not None
+            if wanted and self._ring is None:
+                import zenoh
+
+                self._ring = self._session.declare_subscriber(self.keys.all, zenoh.handlers.RingChannel(RING_CAPACITY))
+                thread = threading.Thread(target=self._pump, args=(self._ring,), name="foxglove-pump", daemon=True)
+                self._pump_threads = [t for t in self._pump_threads if t.is_alive()] + [thread]
+                thread.start()
+            elif not wanted and self._ring is not None:
+                self._close_feed()
+
+    @property
+    def fed(self) -> bool:
+        """Whether the robot's keys reach this process now (always on a bus other than zenoh)."""
+        return self._session is None or self._ring is not None
+
+    def _close_feed(self) -> None:
+        ring, self._ring = self._ring, None
+        try:
+            ring.undeclare()  # its pump's recv raises: the thread ends
+        except Exception:  # the session may be closing already
+            pass
+
+    def _pump(self, ring) -> None:
         """Take samples out of zenoh's ring as they come (until it is undeclared)."""
-        handler = self._ring.handler
+        handler = ring.handler
         while True:
             try:
                 sample = handler.recv()
@@ -286,9 +318,6 @@ class FoxgloveNode:
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="foxglove-view", daemon=True)
         self._thread.start()
-        if self._ring is not None:
-            self._pump_thread = threading.Thread(target=self._pump, name="foxglove-pump", daemon=True)
-            self._pump_thread.start()
 
     def stop(self) -> None:
         self._stop.set()
@@ -298,12 +327,10 @@ class FoxgloveNode:
                     untap()
             except Exception:  # the session may be closing already
                 pass
-        if self._ring is not None:
-            try:
-                self._ring.undeclare()
-            except Exception:  # the session may be closing already
-                pass
-        for thread in (self._pump_thread, self._thread):
+        with self._feed_lock:
+            if self._ring is not None:
+                self._close_feed()
+        for thread in (*self._pump_threads, self._thread):
             if thread is not None:
                 thread.join(5.0)
         self.server.stop()

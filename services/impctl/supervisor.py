@@ -41,6 +41,8 @@ from services.impctl.launcher import (
 )
 
 STATE_FILE = "up.json"
+STATE_WINDOW_S = 0.3
+"""Before each status line the robot state is sampled this long (the rate and the newest state come from it)."""
 
 
 def process_start_ticks(pid: int) -> int | None:
@@ -297,16 +299,24 @@ class Supervisor(Console):
         sampler = Sampler()
         if self.bus is None:
             self._healthy(next(iter(self.services.values())))  # opens the session if no check did
-        if self.bus is not None:
-            self.bus.subscribe(f"{self.o.prefix}/robot/state", sampler)
         started = time.monotonic()
         next_status = started + self.o.status_period_s
+        end_window = None
         while not self.stop_event.is_set():
             if self.o.duration_s is not None and time.monotonic() - started >= self.o.duration_s:
                 break
             self._supervise_once()
-            if time.monotonic() >= next_status:
+            now = time.monotonic()
+            if end_window is None and self.bus is not None and now >= next_status - STATE_WINDOW_S:
+                # The robot's states are sampled over a short window before each status line only: the rest of
+                # the time the robot's 1 kHz stream is not sent to this process at all.
+                sampler.reset()
+                end_window = self.bus.subscription(f"{self.o.prefix}/robot/state", sampler)
+            if now >= next_status:
                 next_status += self.o.status_period_s
+                if end_window is not None:
+                    end_window()
+                    end_window = None
                 robot = summarize_state(*sampler.snapshot())
                 sampler.reset()
                 status = self.status(robot)
@@ -315,6 +325,8 @@ class Supervisor(Console):
                 else:
                     self.status_line(self._status_line(status)[:200] if self._tty else self._status_line(status))
             self.stop_event.wait(0.1)
+        if end_window is not None:
+            end_window()
 
     # -- stop ---------------------------------------------------------------------------------------
 
