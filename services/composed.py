@@ -163,6 +163,11 @@ class RobotProcess:
         # Lockstep waits for every participant anyway: publish on zenoh inline, which also paces the loop to what
         # the transport takes. On a clock (realtime, FRI) the control loop must never wait for the transport.
         deferred = config.gateway.mode == "realtime" or config.gateway.backend == "fri"
+        if hasattr(remote, "express"):
+            # Every control loop runs in here: what goes to zenoh is for observers (the recorder, impctl, viewers),
+            # so it is batched (still reliable and never dropped) instead of one write per message and peer, which
+            # made each put wait on zenoh's transmit queue and halved the lockstep rate of ``impctl up``.
+            remote.express = False
         self.bus = BridgedBus(remote, deferred=deferred, on_outbox_drop=self._outbox_dropped)
         self._events = EventSink(self.bus, keys, "robot_process")
         self._drop_reported_at_s = -1e9

@@ -397,3 +397,26 @@ def test_the_robot_process_refuses_to_start_beside_a_running_controller():
     remote.declare_token("lab/iiwa/@alive/controller")
     with pytest.raises(ValueError, match="lab/iiwa/@alive/controller already run.*use the split layout"):
         RobotProcess(remote, StackConfig())
+
+
+def test_the_robot_process_batches_what_it_publishes_for_observers(tmp_path):
+    """Over a real router: the composed robot process declares its zenoh publishers batched (all its control loops
+    run inside it), while a service of the split layout keeps express publishers for its cross-process loop."""
+    from common.bus import ZenohBus
+    from common.config import BusConfig, StackConfig
+    from services.composed import RobotProcess
+    from tests.procs import Stack
+
+    stack = Stack(tmp_path)
+    stack.start("router")
+    remote = ZenohBus(BusConfig(endpoint=stack.endpoint), mode="client")
+    split = ZenohBus(BusConfig(endpoint=stack.endpoint), mode="client")
+    try:
+        assert remote.express and split.express
+        robot = RobotProcess(remote, StackConfig())
+        assert remote.express is False and split.express is True
+        robot.stop()
+    finally:
+        remote.close()
+        split.close()
+        stack.stop()

@@ -177,6 +177,11 @@ class ZenohBus(Bus):
                 return False
             time.sleep(0.02)
 
+    #: Control keys skip zenoh's batching (each message written at once, to each peer): the lowest latency per
+    #: message, for a control loop across processes. A process whose subscribers are observers turns it off before
+    #: declaring its publishers: its messages are then batched, still reliable and never dropped.
+    express = True
+
     def publisher(self, key: str, *, control: bool = False) -> Publisher:
         if control:
             pub = self.session.declare_publisher(
@@ -184,7 +189,7 @@ class ZenohBus(Bus):
                 encoding=zenoh.Encoding.APPLICATION_JSON,
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,
-                express=True,
+                express=self.express,
             )
         else:
             pub = self.session.declare_publisher(
