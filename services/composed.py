@@ -160,15 +160,17 @@ class RobotProcess:
         if others:
             raise ValueError(f"{', '.join(others)} already run(s) as {keys.prefix}: the composed robot process runs "
                              "them itself (stop them, or use the split layout)")
-        # Lockstep waits for every participant anyway: publish on zenoh inline, which also paces the loop to what
-        # the transport takes. On a clock (realtime, FRI) the control loop must never wait for the transport.
-        deferred = config.gateway.mode == "realtime" or config.gateway.backend == "fri"
+        # Zenoh's side of every put runs on the bridge's outbox thread, beside the control loop. On a clock (realtime,
+        # FRI) the loop must never wait for the transport: a full outbox drops its oldest (counted, an event). In
+        # lockstep nothing runs on a clock and a recording must hold every step: a full outbox makes the loop wait.
+        on_clock = config.gateway.mode == "realtime" or config.gateway.backend == "fri"
         if hasattr(remote, "express"):
             # Every control loop runs in here: what goes to zenoh is for observers (the recorder, impctl, viewers),
             # so it is batched (still reliable and never dropped) instead of one write per message and peer, which
             # made each put wait on zenoh's transmit queue and halved the lockstep rate of ``impctl up``.
             remote.express = False
-        self.bus = BridgedBus(remote, deferred=deferred, on_outbox_drop=self._outbox_dropped)
+        self.bus = BridgedBus(remote, deferred=True, lossless=not on_clock, outbox_limit=20000 if on_clock else 2000,
+                              on_outbox_drop=self._outbox_dropped)
         self._events = EventSink(self.bus, keys, "robot_process")
         self._drop_reported_at_s = -1e9
         self._drops_reported = 0

@@ -258,6 +258,47 @@ def test_the_outbox_drops_the_oldest_puts_and_says_so():
         bus.close()
 
 
+def test_a_lossless_outbox_makes_the_loop_wait_instead_of_dropping():
+    """Lockstep: the same stalled transport makes a put that finds the outbox full wait until half of it was sent;
+    every put goes out, in order, and nothing is dropped."""
+    release = threading.Event()
+    sent: list[bytes] = []
+
+    class Stalled(_Remote):
+        def publisher(self, key, *, control=False):
+            return lambda payload: (release.wait(5), sent.append(payload))
+
+    reports: list[int] = []
+    bus = BridgedBus(Stalled(), deferred=True, lossless=True, outbox_limit=10, on_outbox_drop=reports.append)
+    done = threading.Event()
+    try:
+        put = bus.publisher("lab/iiwa/robot/state", control=True)
+        put(b"0")
+        deadline = time.monotonic() + 2
+        while bus._outbox and time.monotonic() < deadline:  # the outbox thread holds it, in the stalled transport
+            time.sleep(0.001)
+
+        def loop() -> None:
+            for i in range(1, 40):
+                put(str(i).encode())
+            done.set()
+
+        threading.Thread(target=loop, daemon=True).start()
+        time.sleep(0.3)
+        assert not done.is_set() and bus.outbox_waits == 1  # held at the full outbox while the transport stalls
+        assert [p for _, p in bus._outbox] == [str(i).encode() for i in range(1, 12)] and sent == []
+        release.set()
+        assert done.wait(2)
+        deadline = time.monotonic() + 2
+        while len(sent) < 40 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert sent == [str(i).encode() for i in range(40)]
+        assert bus.outbox_dropped == 0 and reports == []
+    finally:
+        release.set()
+        bus.close()
+
+
 @pytest.mark.slow
 def test_fri_composed_at_1_ms_replies_carry_the_torque_of_their_own_state(tmp_path):
     from tests.test_fri_processes import ROBUST, Watch, free_udp_port

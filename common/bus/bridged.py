@@ -15,10 +15,12 @@ every step, and a recorder sees the input either way (re-runs treat puts and con
 Threads: deliveries run on the thread that put first (the control loop, or the FRI socket thread); samples
 from zenoh are handed to a small inbox thread unless a delivery is under way, which then takes them, so a
 long lockstep chain never runs on one of zenoh's threads. With ``deferred`` the zenoh side of every put
-is done by an outbox thread, so a congested transport (control keys block rather than drop) never delays
-the control loop; the outbox keeps at most ``outbox_limit`` puts (about 2.5 s of a 1 kHz robot's traffic) and
-counts those it had to drop, oldest first; ``on_outbox_drop`` is told of each (the robot process makes it an event,
-so that a gap in a recording is never silent).
+is done by an outbox thread (zenoh releases the GIL while it works, so that work overlaps the control loop's),
+and a congested transport (control keys block rather than drop) never delays the control loop; the outbox keeps
+at most ``outbox_limit`` puts (about 2.5 s of a 1 kHz robot's traffic) and counts those it had to drop, oldest
+first; ``on_outbox_drop`` is told of each (the robot process makes it an event, so that a gap in a recording is
+never silent). With ``lossless`` as well (lockstep, where nothing runs on a clock) nothing is dropped: a put that
+finds the outbox full waits until the outbox thread has sent half of it.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ Target = Callback | None
 
 
 class BridgedBus(LocalBus):
-    def __init__(self, remote: Bus, *, deferred: bool = False, outbox_limit: int = 20000,
+    def __init__(self, remote: Bus, *, deferred: bool = False, lossless: bool = False, outbox_limit: int = 20000,
                  on_outbox_drop: Callable[[int], None] | None = None) -> None:
         super().__init__()
         self.remote = remote
@@ -52,6 +54,10 @@ class BridgedBus(LocalBus):
         self._inbox_ready = threading.Event()
         self._threads = [threading.Thread(target=self._inbox_loop, name="bus-inbox", daemon=True)]
         self.outbox_limit = outbox_limit
+        self.lossless = lossless
+        self.outbox_waits = 0
+        """How often a put waited for room in a full outbox (``lossless``)."""
+        self._outbox_room = threading.Event()
         self.outbox_dropped = 0
         self.on_outbox_drop = on_outbox_drop
         self._outbox: collections.deque[tuple[Callable[[bytes], None], bytes]] | None = None
@@ -88,7 +94,13 @@ class BridgedBus(LocalBus):
             remote(payload)
             return
         self._outbox.append((remote, payload))
-        if len(self._outbox) > self.outbox_limit:
+        if len(self._outbox) > self.outbox_limit and self.lossless:
+            self.outbox_waits += 1
+            while len(self._outbox) > self.outbox_limit // 2 and not self._stop.is_set():
+                self._outbox_room.clear()
+                self._outbox_ready.set()
+                self._outbox_room.wait(0.05)
+        elif len(self._outbox) > self.outbox_limit:
             self._outbox.popleft()
             self.outbox_dropped += 1
             if self.on_outbox_drop is not None:
@@ -107,6 +119,9 @@ class BridgedBus(LocalBus):
                 except Exception:  # noqa: BLE001 - a closing session at shutdown; the cores go on
                     if self._stop.is_set():
                         return
+                if self.lossless and len(self._outbox) <= self.outbox_limit // 2:
+                    self._outbox_room.set()
+            self._outbox_room.set()
 
     # -- delivering inside the process ----------------------------------------------------------------
 
