@@ -191,7 +191,9 @@ class FriMockConfig(Section, kw_only=True):
     """Torque mode: the robot's joint impedance around the commanded position (zero, as in torque-overlay practice)."""
     joint_damping_nm_s_rad: Annotated[float, Meta(ge=0.0, le=100.0)] = 0.0
     hold_frequency_hz: Annotated[float, Meta(gt=0.0, le=50.0)] = 10.0
-    """Outside commanding the robot holds its position (critically damped joint servo at this bandwidth)."""
+    """Outside commanding the robot holds its position (critically damped joint servo at this bandwidth, decoupled
+    through the joint-space inertia; at most 0.25 / send period rad/s, 10 Hz at 4 ms, where the discrete servo is
+    well damped)."""
     quality_window: Annotated[int, Meta(ge=5, le=10000)] = 100
     """Cycles over which the reply timing is rated."""
     on_time_fraction: Annotated[float, Meta(gt=0.0, le=1.0)] = 0.5

@@ -291,3 +291,19 @@ def test_a_reply_is_timed_by_its_kernel_arrival_not_by_when_the_emulator_got_rou
     finally:
         client.close()
         node.sock.close()
+
+
+@pytest.mark.parametrize("period_ms, frequency_hz", [(4, 10.0), (1, 10.0), (4, 50.0)])
+def test_the_robots_position_servo_holds_and_settles_without_coupling(period_ms, frequency_hz):
+    """The emulated controller's hold (monitoring): from a 0.01 rad offset on every joint the arm settles on the hold
+    position and stays at rest. The per-joint servo it replaced grew a 1e-9 rad/s departure to over 1 rad/s at 4 ms."""
+    robot = MockController(config(fri_mock=dict(send_period_ms=period_ms, hold_frequency_hz=frequency_hz)))
+    q_hold = robot.sim.q
+    robot.q_hold = q_hold + 0.01
+    peak = 0.0
+    for _ in range(int(round(3.0 / robot.period_s))):  # 3 s
+        robot._step_plant()
+        peak = max(peak, float(np.abs(robot.sim.dq).max()))
+    assert np.abs(robot.sim.q - robot.q_hold).max() < 1e-6
+    assert np.abs(robot.sim.dq).max() < 1e-5
+    assert peak < 0.8  # no fast joint on the way (at 4 ms the servo is capped at 10 Hz)

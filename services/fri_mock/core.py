@@ -413,13 +413,17 @@ class MockController:
             self._set_session(COMMANDING_WAIT, f"automatic start after {elapsed_s:.2f} s in MONITORING_READY")
 
     def _servo(self, target: np.ndarray) -> np.ndarray:
-        """The robot's own position control: critically damped per joint at ``hold_frequency_hz``."""
-        d = self.sim.data
+        """The robot's own position control: every joint critically damped at ``hold_frequency_hz``.
+
+        The PD acceleration times the full joint-space inertia M(q) (computed torque), so the joints do not couple:
+        a per-joint mass (M's diagonal) let the coupling through the wrist, and at a 4 ms send period that servo
+        grew any departure from rest (1e-17 rad/s to 1.6 rad/s in 35 steps)."""
+        d, v = self.sim.data, self.sim.vadr
         mujoco.mj_fullM(self.sim.model, d, self._full_m)
-        mass = np.diag(self._full_m)[self.sim.vadr]
-        w = 2.0 * math.pi * self.cfg.hold_frequency_hz
-        q, dq = d.qpos[self.sim.qadr], d.qvel[self.sim.vadr]
-        return mass * w * w * (target - q) - 2.0 * mass * w * dq
+        # The discrete servo (one torque held per send period) is well damped for w dt up to about 0.25: capped there.
+        w = min(2.0 * math.pi * self.cfg.hold_frequency_hz, 0.25 / self.period_s)
+        q, dq = d.qpos[self.sim.qadr], d.qvel[v]
+        return self._full_m[np.ix_(v, v)] @ (w * w * (target - q) - 2.0 * w * dq)
 
     def _step_plant(self) -> None:
         if self.session == COMMANDING_ACTIVE and self.mode == 3:
