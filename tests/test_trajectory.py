@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from common.codec import encode
-from common.geometry import matrix_from_quat, orientation_error, quat_from_rpy
+from common.geometry import matrix_from_quat, orientation_error, quat_from_rpy, quat_multiply
 from common.messages import Perturbation, Pose, RobotState, TrajectoryCancel, TrajectoryGoal, TrajectoryOverlay
 from services.composed import ComposedStack
 from services.scenario.core import load_script
@@ -469,3 +469,28 @@ def test_lockstep_session_with_trajectory_repeats_bit_for_bit():
 
     first, second = run(), run()
     assert len(first) == 801 and first == second  # commands for states 0..800
+
+
+def test_the_scalar_sample_of_a_straight_plan_equals_the_reference():
+    """A plan from rest toward a pose (the usual goal) is sampled by scalar maths; every field equals the readable
+    formulation to 1e-12 over the whole plan and after it, for moves, rotations, both and neither. A plan from a moving
+    reference (with a cross motion) takes the reference path itself."""
+    rng = np.random.default_rng(11)
+    limits = Limits(0.25, 1.0, 5.0, 0.8, 2.0, 10.0)
+    straight = 0
+    for case in range(40):
+        p0 = rng.uniform(-0.5, 0.5, 3)
+        q0 = quat_from_rpy(*rng.uniform(-3.0, 3.0, 3))
+        move = rng.uniform(-0.2, 0.2, 3) * (case % 4 != 1)
+        turn = quat_from_rpy(*(rng.uniform(-1.0, 1.0, 3) * (case % 4 != 2)))
+        twist0 = np.zeros(6) if case % 5 else np.r_[rng.uniform(-0.05, 0.05, 3), rng.uniform(-0.1, 0.1, 3)]
+        plan = CartesianPlan(p0, q0, twist0, np.zeros(6), p0 + move, quat_multiply(turn, q0), limits)
+        straight += plan._straight is not None
+        for t in np.linspace(-0.1, plan.duration_s + 0.2, 57):
+            fast, ref = plan.sample(float(t)), plan.sample_reference(float(t))
+            for name in ("position_m", "quat_wxyz", "twist", "accel"):
+                np.testing.assert_allclose(getattr(fast, name), getattr(ref, name), rtol=0, atol=1e-12,
+                                           err_msg=f"case {case}, {name} at {t:.3f} s")
+            assert fast.path_s == pytest.approx(ref.path_s, abs=1e-12)
+            assert fast.angle_rad == pytest.approx(ref.angle_rad, abs=1e-12)
+    assert 25 <= straight < 40  # most take the scalar path; those from a moving start do not

@@ -182,10 +182,11 @@ def test_up_as_in_the_readme_zenoh_cli_goal_restart_and_ctrl_c(tmp_path, layout)
         assert steps.max() <= rate_limit_step + 1e-9, (steps.max(), seqs[int(steps.argmax())])
         assert seqs == list(range(seqs[0], seqs[-1] + 1))  # no step was made without a command
         # The launcher's status line samples the robot state over a short window before each line only.
-        robot = lines.wait_for("status", timeout=10)["robot"]
-        while robot is None or not robot.get("rate_hz"):  # just after the restart: no state in the window yet
+        for _ in range(10):  # just after the restart a window may hold no state, or only its last few
             robot = lines.wait_for("status", timeout=10)["robot"]
-        assert robot["rate_hz"] > 50 and robot["samples"] > 10 and 0.1 < robot["window_s"] < 0.35, robot
+            if robot is not None and robot.get("rate_hz") and robot["window_s"] > 0.2:
+                break
+        assert robot["rate_hz"] > 50 and robot["samples"] > 10 and 0.2 < robot["window_s"] < 0.35, robot
 
         up.send_signal(signal.SIGINT)
         assert up.wait(timeout=60) == 0, up.stderr.read()[-2000:]

@@ -102,6 +102,7 @@ class Overlay:
                  fade_s: float = 0.5) -> None:
         self.kind, self.radius_m, self.speed, self.fade_s = kind, radius_m, speed_m_s, fade_s
         self.e_a, self.e_b, self.normal = plane_basis(normal_base)
+        self._plane = (tuple(self.e_a.tolist()), tuple(self.e_b.tolist()))
         self.spiral_back, self.turns = spiral_back, turns
         self._cancel_at: float | None = None
         self._frozen: tuple[np.ndarray, np.ndarray] | None = None
@@ -149,12 +150,15 @@ class Overlay:
         arc, speed = self.ramp.at(2.0 * leg - t_s if inward else t_s)
         phi = spiral_angle(arc, self.pitch)
         r = self.pitch * phi
-        radial = math.cos(phi) * self.e_a + math.sin(phi) * self.e_b
-        tangent = -math.sin(phi) * self.e_a + math.cos(phi) * self.e_b
-        # d/dphi of r(phi)(cos, sin) = pitch * radial + r * tangent; unit tangent times path speed.
-        direction = self.pitch * radial + r * tangent
-        direction /= np.linalg.norm(direction)
-        velocity = (-speed if inward else speed) * direction
+        c, s = math.cos(phi), math.sin(phi)
+        # In the plane's axes (e_a, e_b): radial (c, s), tangent (-s, c); d/dphi of r(phi) (c, s) is
+        # pitch * radial + r * tangent, and the velocity is its unit vector times the path speed (scalar maths:
+        # this runs every step).
+        da, db = self.pitch * c - r * s, self.pitch * s + r * c
+        along = (-speed if inward else speed) / math.hypot(da, db)
+        (ax, ay, az), (bx, by, bz) = self._plane
+        offset = np.array((r * (c * ax + s * bx), r * (c * ay + s * by), r * (c * az + s * bz)))
+        velocity = np.array((along * (da * ax + db * bx), along * (da * ay + db * by), along * (da * az + db * bz)))
         end = 2.0 * leg if self.spiral_back else leg
         if t_s < self.ramp.ramp_s:
             state = "fading_in"
@@ -164,7 +168,7 @@ class Overlay:
             state = "fading_out"
         else:
             state = "on"
-        return r * radial, velocity, state
+        return offset, velocity, state
 
     def _circle(self, t_s: float) -> tuple[np.ndarray, np.ndarray, str]:
         R, fade = self.radius_m, self.radial_fade_s

@@ -118,6 +118,7 @@ class CartesianPlan:
         self.R = _frame(_direction(rot, w0, _EPS_RAD), w0, dw0, _EPS_RAD)
         self._T, self._R = np.array(self.T), np.array(self.R)
         self._plan(v0, w0, a0, dw0)
+        self._straight = self._straight_path()
 
     @classmethod
     def stop(cls, p0: np.ndarray, q0: np.ndarray, twist0: np.ndarray, accel0: np.ndarray, limits: Limits,
@@ -198,6 +199,38 @@ class CartesianPlan:
 
     def sample(self, t_s: float) -> Sample:
         """The reference ``t_s`` seconds after the plan's start (at rest on the goal after its end)."""
+        if self._straight is not None:
+            return self._sample_straight(t_s)
+        return self.sample_reference(t_s)
+
+    def _straight_path(self) -> tuple | None:
+        """For the usual plan (trapezoids from rest, nothing across the path or the rotation axis): the profiles and
+        the unit vectors ``_sample_straight`` needs, as floats; None for any other plan."""
+        if self._jerk is not None or not all(isinstance(p, Still) for p in (*self._profiles_t[1:], *self._profiles_r[1:])):
+            return None
+        return (self._profiles_t[0], self._profiles_r[0], tuple(self.p0.tolist()), tuple(self._T[0].tolist()),
+                tuple(self._R[0].tolist()), tuple(self.q0.tolist()))
+
+    def _sample_straight(self, t_s: float) -> Sample:
+        """``sample_reference`` for a straight plan, in scalar maths (a trajectory step's cost; the tests hold the two
+        equal): along the path direction u, about the fixed axis n, ``q = exp(n theta) q0``."""
+        main_t, main_r, (px, py, pz), (ux, uy, uz), (nx, ny, nz), (qw, qx, qy, qz) = self._straight
+        x, v, a = main_t.sample(t_s)
+        theta, omega, alpha = main_r.sample(t_s)
+        half = 0.5 * theta
+        c, k = math.cos(half), math.sin(half)
+        ew, ex, ey, ez = c, k * nx, k * ny, k * nz  # quat_exp(n theta), n a unit vector
+        w = ew * qw - ex * qx - ey * qy - ez * qz
+        i = ew * qx + ex * qw + ey * qz - ez * qy
+        j = ew * qy - ex * qz + ey * qw + ez * qx
+        m = ew * qz + ex * qy - ey * qx + ez * qw
+        scale = 1.0 / math.sqrt(w * w + i * i + j * j + m * m)
+        return Sample(np.array((px + x * ux, py + x * uy, pz + x * uz)), np.array((w * scale, i * scale, j * scale, m * scale)),
+                      np.array((v * ux, v * uy, v * uz, omega * nx, omega * ny, omega * nz)),
+                      np.array((a * ux, a * uy, a * uz, alpha * nx, alpha * ny, alpha * nz)), float(x), float(theta))
+
+    def sample_reference(self, t_s: float) -> Sample:
+        """``sample`` in the readable formulation (matrices and quaternion algebra), for every kind of plan."""
         if self._jerk is not None:
             x, v, a = self._jerk.sample(t_s)
             xt, vt, at, xr, vr, ar = x[:3], v[:3], a[:3], x[3:], v[3:], a[3:]
