@@ -132,12 +132,15 @@ class Up:
             time.sleep(0.2)
         raise RuntimeError(f"impctl up did not get ready: {(self.dir / 'up.log').read_text(errors='replace')[-800:]}")
 
-    def impctl(self, *argv: str) -> dict:
+    def impctl(self, *argv: str, outcome: bool = False) -> dict:
+        """``impctl --json ARGV``'s last JSON line; ``outcome``: also when it exits non-zero with one (a goal that
+        ended otherwise than done is a result, not a failure of the benchmark)."""
         result = subprocess.run([sys.executable, "-m", "services.impctl", "--endpoint", self.endpoint, "--json", *argv],
                                 capture_output=True, text=True, env=child_env(), cwd=REPO, timeout=120)
-        if result.returncode != 0:
-            raise RuntimeError(f"impctl {' '.join(argv)}: {result.stderr.strip()[-400:]}")
-        return json.loads(result.stdout.strip().splitlines()[-1])
+        lines = result.stdout.strip().splitlines()
+        if result.returncode != 0 and not (outcome and lines):
+            raise RuntimeError(f"impctl {' '.join(argv)}: {(result.stderr.strip() or result.stdout.strip())[-400:]}")
+        return json.loads(lines[-1])
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -188,7 +191,7 @@ def up_realtime(workdir: Path, layout: str, window_s: float) -> dict:
         watch.wait(lambda s: s.cycles_fresh > 100, 30, [], required=False)
         time.sleep(0.5)
         t0, s0, _ = watch.snapshot()
-        goal = up.impctl("goto", "0", "0.05", "0", "--relative", "--wait", "--id", "bench")
+        goal = up.impctl("goto", "0", "0.05", "0", "--relative", "--wait", "--id", "bench", outcome=True)
         up.impctl("spiral", "--radius", "0.01", "--spacing", "0.002", "--id", "bench")
         time.sleep(max(0.0, window_s - ((time.perf_counter_ns() - t0) * NS)))
         t1, s1, _ = watch.snapshot()
@@ -204,6 +207,10 @@ def up_realtime(workdir: Path, layout: str, window_s: float) -> dict:
             "steps_per_s": (s1.seq - s0.seq) / ((t1 - t0) * NS),
             "watchdog_holds": sum(1 for e in holds if e.code == "watchdog_hold"),
             "goal_s": goal.get("time_elapsed_s"), "goal_planned_s": goal.get("time_total_s"), "goal_state": goal.get("state")}
+
+
+def _seconds(value: float | None) -> str:
+    return "?" if value is None else f"{value:.3f} s"
 
 
 # -- 3. compute per step of each service --------------------------------------------------------------------
@@ -386,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
                 note(f"impctl up --mode realtime, {name}, {realtime_s:g} s, every service + recorder, goal + spiral: "
                      f"{x['fresh_share']:.2%} fresh (aim >= 99.9 %), {x['late']} late, {x['missed']} missed, "
                      f"{x['steps_per_s']:.0f} steps/s, watchdog holds {x['watchdog_holds']} (aim 0); goal 5 cm "
-                     f"{x['goal_state']} in {x['goal_s']} s (planned {x['goal_planned_s']:.2f} s)")
+                     f"{x['goal_state']} in {_seconds(x['goal_s'])} (planned {_seconds(x['goal_planned_s'])})")
     rc, rs = r.get("realtime_composed"), r.get("realtime_split")
     if rc:
         note(f"realtime gateway + controller composed in one process: {rc['fresh'] / max(1, rc['cycles']):.2%} fresh, "

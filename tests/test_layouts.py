@@ -224,9 +224,9 @@ def test_a_zenoh_session_runs_callbacks_of_different_keys_in_arrival_order(tmp_p
         stack.stop()
 
 
-def test_the_outbox_drops_the_oldest_puts_and_says_so():
-    """Deferred (a clock runs the loop): a stalled transport costs the loop nothing; beyond the outbox's limit the
-    oldest puts go, each counted and reported."""
+def _stalled_outbox(lossless: bool):
+    """A deferred bridge (outbox limit 10) over a transport that stalls until ``release`` is set, with put ``0``
+    already in the stalled transport's hands: (bus, put, release, what the transport sent, the drop reports)."""
     release = threading.Event()
     sent: list[bytes] = []
 
@@ -235,13 +235,20 @@ def test_the_outbox_drops_the_oldest_puts_and_says_so():
             return lambda payload: (release.wait(5), sent.append(payload))
 
     reports: list[int] = []
-    bus = BridgedBus(Stalled(), deferred=True, outbox_limit=10, on_outbox_drop=reports.append)
+    bus = BridgedBus(Stalled(), deferred=True, lossless=lossless, outbox_limit=10, on_outbox_drop=reports.append)
+    put = bus.publisher("lab/iiwa/robot/state", control=True)
+    put(b"0")
+    deadline = time.monotonic() + 2
+    while bus._outbox and time.monotonic() < deadline:  # the outbox thread holds it, in the stalled transport
+        time.sleep(0.001)
+    return bus, put, release, sent, reports
+
+
+def test_the_outbox_drops_the_oldest_puts_and_says_so():
+    """Deferred (a clock runs the loop): a stalled transport costs the loop nothing; beyond the outbox's limit the
+    oldest puts go, each counted and reported."""
+    bus, put, release, sent, reports = _stalled_outbox(lossless=False)
     try:
-        put = bus.publisher("lab/iiwa/robot/state", control=True)
-        put(b"0")
-        deadline = time.monotonic() + 2
-        while bus._outbox and time.monotonic() < deadline:  # the outbox thread holds it, in the stalled transport
-            time.sleep(0.001)
         t0 = time.monotonic()
         for i in range(1, 40):
             put(str(i).encode())
@@ -261,23 +268,9 @@ def test_the_outbox_drops_the_oldest_puts_and_says_so():
 def test_a_lossless_outbox_makes_the_loop_wait_instead_of_dropping():
     """Lockstep: the same stalled transport makes a put that finds the outbox full wait until half of it was sent;
     every put goes out, in order, and nothing is dropped."""
-    release = threading.Event()
-    sent: list[bytes] = []
-
-    class Stalled(_Remote):
-        def publisher(self, key, *, control=False):
-            return lambda payload: (release.wait(5), sent.append(payload))
-
-    reports: list[int] = []
-    bus = BridgedBus(Stalled(), deferred=True, lossless=True, outbox_limit=10, on_outbox_drop=reports.append)
+    bus, put, release, sent, reports = _stalled_outbox(lossless=True)
     done = threading.Event()
     try:
-        put = bus.publisher("lab/iiwa/robot/state", control=True)
-        put(b"0")
-        deadline = time.monotonic() + 2
-        while bus._outbox and time.monotonic() < deadline:  # the outbox thread holds it, in the stalled transport
-            time.sleep(0.001)
-
         def loop() -> None:
             for i in range(1, 40):
                 put(str(i).encode())
