@@ -160,6 +160,10 @@ class ImpedanceController:
                                  + p.damping_factor_translational + p.damping_factor_rotational
                                  + [p.stiffness_nullspace_nm_rad, p.damping_factor_nullspace])
         self._nullspace_target = None if p.nullspace_target_rad is None else _vec(p.nullspace_target_rad)
+        self._barrier_gains = BarrierGains(p.joint_limit_zone_rad, p.joint_limit_torque_fraction,
+                                           p.joint_limit_damping_factor) if p.joint_limit_avoidance else None
+        self._brake_gains = BrakeGains(p.joint_speed_start_fraction, p.joint_speed_full_fraction,
+                                       p.joint_speed_brake_s) if p.joint_speed_braking else None
 
     def _set_reference(self, ref: PoseReference) -> None:
         self._reference = ref
@@ -325,12 +329,10 @@ class ImpedanceController:
             # The gateway holds the arm with its own torque: the next command ramps from what it applies.
             applied = _vec(state.tau_commanded_nm)
             self.guard.reset(applied if out.tau_gravity_nm is None else applied - out.tau_gravity_nm)
-        barrier_gains = BarrierGains(p.joint_limit_zone_rad, p.joint_limit_torque_fraction,
-                                     p.joint_limit_damping_factor) if p.joint_limit_avoidance else None
+        barrier_gains = self._barrier_gains
         barrier = self.joint_limits(q, dq, barrier_gains)
         tau_law = out.tau_nm + barrier.tau_nm if barrier.active else out.tau_nm
-        brake = self.joint_speed(q, dq, BrakeGains(p.joint_speed_start_fraction, p.joint_speed_full_fraction,
-                                                    p.joint_speed_brake_s) if p.joint_speed_braking else None)
+        brake = self.joint_speed(q, dq, self._brake_gains)
         if brake.active:
             tau_law = tau_law + brake.tau_nm
         # One sample's rate budget: after an outage the measured dt is long, but the new torque applies at once.
