@@ -32,11 +32,17 @@ COPY common ./common
 COPY services ./services
 COPY impedance_stack ./impedance_stack
 COPY deploy ./deploy
+# The compiled kernels (numba) are compiled here, once, into a cache the services then load in well under a second
+# (compiling them at a service's start takes tens of seconds on a small machine).
+ENV NUMBA_CACHE_DIR=/opt/numba-cache
 RUN --mount=type=secret,id=pip_cert \
     if [ -s /run/secrets/pip_cert ]; then export PIP_CERT=/run/secrets/pip_cert; fi \
     && pip install --no-cache-dir --no-deps --no-build-isolation . \
     && useradd --uid 1000 --create-home stack \
-    && mkdir -p /recordings && chown stack /recordings
+    && mkdir -p /recordings && chown stack /recordings \
+    && python -c "from common.robot_model import load_pinocchio; from services.controller.fast_law import FastImpedanceLaw; \
+from services.ft_estimator.core import FtEstimator; m = load_pinocchio(); FastImpedanceLaw(m); FtEstimator(m)" \
+    && chown -R stack /opt/numba-cache
 USER stack
 
 # Each service in compose.yaml gives its own command; this default is the router.

@@ -27,7 +27,7 @@ import pinocchio as pin
 from common.bounds import FT_BOUNDS, OutOfBounds, saturate
 from common.codec import InvalidMessage, check_finite
 from common.config import FtParams
-from common.messages import Event, FtWrench, FtZero, RobotState
+from common.messages import Event, FtWrench, FtZero, Pose, RobotState
 from common.robot_model import TCP_SITE
 from services.ft_estimator import kernel
 from services.ft_estimator.filters import LowPass, deadband
@@ -35,6 +35,7 @@ from services.ft_estimator.mapping import CONDITION_CAP, wrench_from_torques_fas
 from services.ft_estimator.observer import MomentumObserver
 
 SOURCE = "ft_estimator"
+_ORIGIN = Pose([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
 #: The observer is trusted after this many time constants 1/K (99.3% of a step).
 WARMUP_TIME_CONSTANTS = 5.0
 #: A longer gap between two states restarts the momentum balance (the estimate is kept) [s].
@@ -119,6 +120,20 @@ class FtEstimator:
         self._no_dynamics = (np.zeros((pin_model.nv, pin_model.nv)), np.zeros((pin_model.nv, pin_model.nv)),
                              np.zeros(pin_model.nv))
         self._pending: list[FtZero] = []
+        self.reset()
+        if self.fast:
+            self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Run the compiled kernels once, with the argument types of a real step, so that numba compiles them now
+        (about 12 s on a cold cache here, well under a second from its on-disk cache) and not at the first state."""
+        q = np.zeros(self.model.nv)
+        state = RobotState(seq=0, stamp_ns=0, q_rad=q.tolist(), dq_rad_s=q.tolist(), tau_measured_nm=q.tolist(),
+                           tau_commanded_nm=q.tolist(), tau_external_nm=q.tolist(),
+                           pose_flange_base=_ORIGIN, pose_tool_base=_ORIGIN)
+        self._estimate_fast(state, state.sample_time_s, [])
+        self._zero = _ZeroWindow(0.0)
+        self._estimate_fast(state, state.sample_time_s, [])  # the split call a bias window makes
         self.reset()
 
     def reset(self) -> None:
