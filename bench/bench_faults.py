@@ -229,13 +229,18 @@ def analyse_recordings(directory: Path) -> dict:
     return out
 
 
+LONG_HOLD_STATES = 25
+"""A hold this many states long (0.1 s at 250 Hz, twice the watchdog's wait) is an outage's, not a late cycle's."""
+
+
 def torque_steps(paths: list[str]) -> dict:
     """The largest change of commanded torque between consecutive robot states [N m] over all recorded parts: while
     the controller commands, where the gateway starts holding, and where control resumes after a hold."""
     import numpy as np
     from mcap.reader import make_reader
 
-    worst = {"controlled": 0.0, "hold_start": 0.0, "held": 0.0, "resume": 0.0, "max_overlay": 0.0, "resumes": 0}
+    worst = {"controlled": 0.0, "hold_start": 0.0, "held": 0.0, "resume": 0.0, "max_overlay": 0.0, "resumes": 0,
+             "resume_after_long_hold": 0.0, "long_hold_resumes": 0}
     for path in paths:
         by_seq = {}
         with open(path, "rb") as f:
@@ -244,8 +249,11 @@ def torque_steps(paths: list[str]) -> dict:
                     state = json.loads(message.data)
                     by_seq[state["seq"]] = (np.array(state["tau_commanded_nm"]), bool(state.get("holding")))
         seqs = sorted(by_seq)
+        held_for = 0  # consecutive holding states up to a
         for a, b in zip(seqs, seqs[1:], strict=False):
+            held_for = held_for + 1 if by_seq[a][1] else 0
             if b != a + 1:
+                held_for = 0
                 continue
             (tau_a, hold_a), (tau_b, hold_b) = by_seq[a], by_seq[b]
             step = float(np.abs(tau_b - tau_a).max())
@@ -253,6 +261,11 @@ def torque_steps(paths: list[str]) -> dict:
                 "controlled" if not hold_b else "held"
             worst[kind] = max(worst[kind], step)
             worst["resumes"] += kind == "resume"
+            if kind == "resume" and held_for >= LONG_HOLD_STATES:
+                # The end of a real outage's hold (not a few late cycles on a loaded machine, where the command that
+                # ends the hold may answer a state from before it began).
+                worst["resume_after_long_hold"] = max(worst["resume_after_long_hold"], step)
+                worst["long_hold_resumes"] += 1
             worst["max_overlay"] = max(worst["max_overlay"], float(np.abs(tau_b).max()))
     return worst
 

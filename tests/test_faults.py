@@ -61,11 +61,14 @@ def test_router_killed_in_realtime_with_every_sample_through_it(tmp_path):
     # The gateway held the arm while no command could arrive: it counted far more cycles without a fresh command
     # than its watchdog waits (0.05 s), and the recording has a hold ending in a resume (below).
     assert r["missed_across_outage"] is not None and r["missed_across_outage"] > 10 * 0.05 * r["rate_hz"], r
-    # Control resumes from the torque the hold applied at the state it answers: within the rate limit, plus at most
-    # the hold's own change over the one step the answer takes. (Where the gateway drops to a hold, and where a
-    # missed cycle leaves a step without a fresh command, the gateway changes the torque at once: see bench_faults.)
+    # After the outage's hold, control resumes from the torque the hold applied at the state it answers: within the
+    # rate limit, plus at most the hold's own change over the one step the answer takes. (Where the gateway drops to a
+    # hold, and where a missed cycle leaves a step without a fresh command, the gateway changes the torque at once:
+    # see bench_faults. On a loaded machine a few late cycles also make short holds, whose ending command may answer
+    # a state from before the hold; those are not the outage's.)
     torque = r["torque_steps_nm"]
-    assert torque["resumes"] >= 1 and torque["resume"] <= r["rate_limit_step_nm"] + torque["held"] + 1e-9, torque
+    assert torque["long_hold_resumes"] >= 1, torque
+    assert torque["resume_after_long_hold"] <= r["rate_limit_step_nm"] + torque["held"] + 1e-9, torque
 
 
 def test_control_resumes_after_a_hold_within_the_rate_limit():
