@@ -176,7 +176,9 @@ def record_trajectory(n: int) -> dict:
     pin_model = load_pinocchio()
     params = ControllerParams()
     sim = SimRobot()
-    ctrl = ImpedanceController(pin_model, params)
+    # The readable step calls the law once per step, so its calls can be recorded (the compiled step gives the
+    # same numbers: tests/test_fast_step.py).
+    ctrl = ImpedanceController(pin_model, params, fast=False)
     law_calls: list[tuple[tuple, dict, object]] = []
     compute = ctrl.law.compute
 
@@ -219,8 +221,8 @@ def bench_tick(ticks: int, warm: int) -> dict:
     states, schedule = traj["states"], traj["schedule"]
     payloads = [encode(s) for s in states]
 
-    def controller() -> ImpedanceController:
-        return ImpedanceController(traj["pin_model"], copy.deepcopy(traj["params"]))
+    def controller(fast: bool | None = None) -> ImpedanceController:
+        return ImpedanceController(traj["pin_model"], copy.deepcopy(traj["params"]), fast=fast)
 
     clock = time.perf_counter_ns
     # Timer overhead (two back-to-back reads).
@@ -262,8 +264,27 @@ def bench_tick(ticks: int, warm: int) -> dict:
                 law.compute(*args, **kwargs)
                 samples.append(clock() - t0)
 
-    # Core overhead: the same steps with the law replaced by its recorded output (filters, guard, messages).
-    ctrl = controller()
+    # The readable step (fast=False), and its overhead: the same steps with the law replaced by its recorded
+    # output (filters, guard, messages).
+    readable_ns = []
+    ctrl = controller(fast=False)
+    with quiet_gc():
+        for k in range(n):
+            if k in schedule:
+                ctrl.submit(copy.deepcopy(schedule[k]))
+            t0 = clock()
+            ctrl.step(states[k])
+            readable_ns.append(clock() - t0)
+    # What the compiled step leaves to Pinocchio: its model terms on the recorded states.
+    terms_law = FastImpedanceLaw(traj["pin_model"], self_check=False)
+    terms_ns = []
+    with quiet_gc():
+        for state in states:
+            q, dq = np.asarray(state.q_rad), np.asarray(state.dq_rad_s)
+            t0 = clock()
+            terms_law.model_terms(q, dq, True, True, True)
+            terms_ns.append(clock() - t0)
+    ctrl = controller(fast=False)
     outputs = iter([copy.deepcopy(out) for _, _, out in traj["law_calls"]])
     ctrl.law.compute = lambda *a, **k: next(outputs)
     overhead_ns = []
@@ -316,6 +337,9 @@ def bench_tick(ticks: int, warm: int) -> dict:
         "law_reference": stats_us(law_ref_ns[law_cut]),
         "law_compiled": FastImpedanceLaw(traj["pin_model"], self_check=False).compiled,
         "core_overhead": stats_us(overhead_ns[cut]),
+        "readable_step": stats_us(readable_ns[cut]),
+        "model_terms": stats_us(terms_ns[cut]),
+        "step_compiled": controller().fast,
         "robot_state_encode": stats_us(enc_state_ns[cut]),
         "robot_state_decode": stats_us(dec_ns[cut]),
         "command_encode": stats_us(enc_cmd_ns[cut]),
@@ -410,17 +434,22 @@ def print_tick(r: dict) -> None:
     def share(a: dict, b: dict) -> str:
         return f"{100 * a['median_us'] / b['median_us']:.0f}%"
 
-    t.row("ImpedanceController.step", fmt_us(step), "mujoco.mj_step (same model)", fmt_us(mj), ratio(step, mj),
+    step_name = "ImpedanceController.step" if r["step_compiled"] else "ImpedanceController.step (NO numba: readable)"
+    t.row(step_name, fmt_us(step), "mujoco.mj_step (same model)", fmt_us(mj), ratio(step, mj),
           _aim(step["median_us"] <= 3 * mj_med and step["p99_us"] <= 10 * mj_med, "med <= 3x, p99 <= 10x"))
     t.row("SimRobot.step (gateway plant step)", fmt_us(r["sim_robot_step"]), "mujoco.mj_step (same model)",
           fmt_us(mj), ratio(r["sim_robot_step"], mj), _aim(r["sim_robot_step"]["median_us"] <= 2 * mj_med, "med <= 2x"))
+    t.row("  readable step (fast=False, the tests' oracle)", fmt_us(r["readable_step"]), "ImpedanceController.step",
+          fmt_us(step), ratio(r["readable_step"], step))
+    t.row("  Pinocchio terms (J, M^-1, g, C dq + g)", fmt_us(r["model_terms"]), "ImpedanceController.step",
+          fmt_us(step), share(r["model_terms"], step))
     law_name = "FastImpedanceLaw" if r["law_compiled"] else "FastImpedanceLaw (NO numba: reference)"
-    t.row(f"  law alone: {law_name}.compute", fmt_us(r["law_compute"]), "ImpedanceController.step", fmt_us(step),
-          share(r["law_compute"], step))
+    t.row(f"  law alone: {law_name}.compute", fmt_us(r["law_compute"]), "readable step", fmt_us(r["readable_step"]),
+          share(r["law_compute"], r["readable_step"]))
     t.row("  reference law (NumPy, the tests' oracle)", fmt_us(r["law_reference"]), f"{law_name}",
           fmt_us(r["law_compute"]), ratio(r["law_reference"], r["law_compute"]))
-    t.row("  core overhead (step, law stubbed)", fmt_us(r["core_overhead"]), "ImpedanceController.step",
-          fmt_us(step), share(r["core_overhead"], step))
+    t.row("  readable step's overhead (law stubbed)", fmt_us(r["core_overhead"]), "readable step",
+          fmt_us(r["readable_step"]), share(r["core_overhead"], r["readable_step"]))
     t.row(f"RobotState encode ({r['robot_state_bytes']} B JSON)", fmt_us(r["robot_state_encode"]),
           "mujoco.mj_step (same model)", fmt_us(mj), ratio(r["robot_state_encode"], mj))
     t.row("RobotState decode (typed + finite check)", fmt_us(r["robot_state_decode"]), "mujoco.mj_step (same model)",

@@ -40,8 +40,8 @@ RUN --mount=type=secret,id=pip_cert \
     && pip install --no-cache-dir --no-deps --no-build-isolation . \
     && useradd --uid 1000 --create-home stack \
     && mkdir -p /recordings && chown stack /recordings \
-    && python -c "from common.robot_model import load_pinocchio; from services.controller.fast_law import FastImpedanceLaw; \
-from services.ft_estimator.core import FtEstimator; m = load_pinocchio(); FastImpedanceLaw(m); FtEstimator(m)" \
+    && python -c "from common.robot_model import load_pinocchio; from services.controller.core import ImpedanceController; \
+from services.ft_estimator.core import FtEstimator; m = load_pinocchio(); ImpedanceController(m); FtEstimator(m)" \
     && chown -R stack /opt/numba-cache
 USER stack
 

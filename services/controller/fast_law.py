@@ -62,21 +62,10 @@ class FastImpedanceLaw(ImpedanceLaw):
         if not self.compiled:
             return super().compute(q, dq, position_ref_base_m, quat_ref_base_wxyz, twist_ref_base, wrench_cmd_base,
                                    q_nullspace_rad, gains)
-        model, data = self.model, self.data
         inertia = gains.damping_design == "inertia"
         dynamic = gains.nullspace_projector == "dynamic"
-        # Model terms, each computed only when an option reads it. computeMinverse runs first: it refills the
-        # joint Jacobians, which computeJointJacobians then leaves exactly as the reference law sees them.
-        Minv = pin.computeMinverse(model, data, q) if inertia or dynamic else self._zero_nn
-        pin.computeJointJacobians(model, data, q)
-        oMf = pin.updateFramePlacement(model, data, self.frame_id)  # returns the TCP placement: no oMf lookup
-        J = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
-        g = None
-        nle = self._zero_nv
-        if gains.coriolis or gains.gravity:
-            g = pin.computeGeneralizedGravity(model, data, q).copy()
-            if gains.coriolis:
-                nle = pin.nonLinearEffects(model, data, q, dq)
+        J, Minv, nle, g, oMf = self.model_terms(q, dq, inertia or dynamic, gains.coriolis,
+                                                gains.coriolis or gains.gravity)
         s = self._scalars
         s[kernel.SCALAR_KN] = gains.stiffness_nullspace
         s[kernel.SCALAR_ZN] = gains.damping_factor_nullspace
@@ -85,7 +74,7 @@ class FastImpedanceLaw(ImpedanceLaw):
         s[kernel.SCALAR_CLAMP_R] = gains.error_clamp_rotational_rad
         has_twist = twist_ref_base is not None
         kernel.impedance_torque(
-            J, Minv, nle, self._zero_nv if g is None else g, oMf.translation, oMf.rotation, q, dq,
+            J, Minv, nle, g, oMf.translation, oMf.rotation, q, dq,
             position_ref_base_m, quat_ref_base_wxyz, twist_ref_base if has_twist else self._zero6, wrench_cmd_base,
             q_nullspace_rad, gains.stiffness, gains.damping_factor, s, inertia, dynamic, gains.coriolis, has_twist,
             self._out,
@@ -95,6 +84,21 @@ class FastImpedanceLaw(ImpedanceLaw):
             out[0:7], out[7:10], out[10:14], out[14:20], out[20:26], out[26:32], g if gains.gravity else None,
             out[32:38],
         )
+
+    def model_terms(self, q: np.ndarray, dq: np.ndarray, need_minv: bool, need_nle: bool, need_g: bool):
+        """Pinocchio's terms for one step, each only when asked: ``(J, M^-1, C dq + g, g, oMf)``, zeros for
+        those not asked (``J`` in LOCAL_WORLD_ALIGNED; ``M^-1`` with only its upper triangle filled)."""
+        model, data = self.model, self.data
+        # computeMinverse runs first: it refills the joint Jacobians, which computeJointJacobians then leaves
+        # exactly as the reference law sees them.
+        Minv = pin.computeMinverse(model, data, q) if need_minv else self._zero_nn
+        pin.computeJointJacobians(model, data, q)
+        oMf = pin.updateFramePlacement(model, data, self.frame_id)  # returns the TCP placement: no oMf lookup
+        J = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
+        # g is copied: the caller may keep it, and Pinocchio reuses its buffer.
+        g = pin.computeGeneralizedGravity(model, data, q).copy() if need_g else self._zero_nv
+        nle = pin.nonLinearEffects(model, data, q, dq) if need_nle else self._zero_nv
+        return J, Minv, nle, g, oMf
 
     # -- the construction check -------------------------------------------------------------------
 

@@ -25,8 +25,13 @@ def blend(tau_s: float, dt_s: float) -> float:
 class LowPass:
     """Vector first-order low-pass: ``x += blend(tau, dt) * (target - x)``."""
 
-    def __init__(self, initial: np.ndarray) -> None:
-        self.value = np.array(initial, dtype=float)
+    def __init__(self, initial: np.ndarray, buffer: np.ndarray | None = None) -> None:
+        """``buffer``: where the value lives (a view into a larger state array), else an array of its own."""
+        if buffer is None:
+            self.value = np.array(initial, dtype=float)
+        else:
+            buffer[:] = initial
+            self.value = buffer
         self._delta = np.empty_like(self.value)
 
     def step(self, target: np.ndarray, tau_s: float, dt_s: float) -> np.ndarray:
@@ -40,9 +45,12 @@ class LowPass:
 class PoseLowPass:
     """First-order filter on a pose: linear on position, slerp on orientation (w, x, y, z)."""
 
-    def __init__(self, position_m: np.ndarray, quat_wxyz: np.ndarray) -> None:
-        self.position_m = np.array(position_m, dtype=float)
-        self.quat_wxyz = np.array(quat_wxyz, dtype=float)
+    def __init__(self, position_m: np.ndarray, quat_wxyz: np.ndarray,
+                 buffer: np.ndarray | None = None) -> None:
+        """``buffer`` (7): where position and quaternion live, as for ``LowPass``."""
+        buffer = np.empty(7) if buffer is None else buffer
+        self.position_m, self.quat_wxyz = buffer[0:3], buffer[3:7]
+        self.reset(position_m, quat_wxyz)
 
     def reset(self, position_m: np.ndarray, quat_wxyz: np.ndarray) -> None:
         self.position_m[:] = position_m

@@ -24,9 +24,11 @@ class TorqueGuard:
     A non-finite law output is replaced by the last safe torque moved toward zero.
     """
 
-    def __init__(self, torque_limit_nm: np.ndarray) -> None:
+    def __init__(self, torque_limit_nm: np.ndarray, buffer: np.ndarray | None = None) -> None:
+        """``buffer``: where the last torque lives (a view into a larger state array), else an array of its own."""
         self.torque_limit_nm = np.asarray(torque_limit_nm, dtype=float)
-        self.last_nm = np.zeros_like(self.torque_limit_nm)
+        self.last_nm = np.zeros_like(self.torque_limit_nm) if buffer is None else buffer
+        self.last_nm[:] = 0.0
 
     def reset(self, tau_nm: np.ndarray | None = None) -> None:
         self.last_nm[:] = 0.0 if tau_nm is None else tau_nm
