@@ -128,3 +128,21 @@ def test_gravity_compensation_off_leaves_gravity_to_the_controller():
     assert np.abs(sim.dq).max() > 1e-4  # it falls
     with_compensation = SimRobot(GatewayConfig(scene="empty"))
     np.testing.assert_allclose(with_compensation.gravity_torque(), g, rtol=0, atol=1e-12)
+
+
+def test_torque_clamp_equals_clip_with_nan_as_zero():
+    """The plant's one-pass clamp against NumPy's: limits, infinities to their limit, NaN to zero."""
+    from common.robot_limits import TORQUE_LIMIT_NM
+    from services.gateway.sim_core import clamp_torque
+
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        tau = rng.uniform(-2.0, 2.0, 7) * TORQUE_LIMIT_NM
+        tau[rng.integers(7)] = rng.choice([np.nan, np.inf, -np.inf, 0.0])
+        expected = np.nan_to_num(np.clip(tau, -TORQUE_LIMIT_NM, TORQUE_LIMIT_NM), nan=0.0)
+        out = np.empty(7)
+        clamp_torque(tau, -TORQUE_LIMIT_NM, TORQUE_LIMIT_NM, out)
+        assert np.array_equal(out, expected), (tau, out, expected)
+    sim = SimRobot()
+    sim.step([np.nan, np.inf, -np.inf, 1.0, -1.0, 0.0, 1e9])
+    assert sim.tau_commanded.tolist() == [0.0, *TORQUE_LIMIT_NM[1:3] * [1, -1], 1.0, -1.0, 0.0, TORQUE_LIMIT_NM[6]]

@@ -16,6 +16,8 @@ contact forces of the ground truth.
 
 from __future__ import annotations
 
+import math
+
 import msgspec
 import mujoco
 import numpy as np
@@ -30,6 +32,7 @@ from common.bounds import (
 )
 from common.codec import InvalidMessage, check_finite
 from common.config import GatewayConfig, ToolConfig
+from common.jit import jit
 from common.messages import Perturbation, Pose, RobotState, SimTruth
 from common.robot_model import (
     FLANGE_SITE,
@@ -49,6 +52,21 @@ SOURCE = "gateway"
 
 class PerturbationRejected(ValueError):
     """A perturbation naming an unknown body or holding non-finite numbers."""
+
+
+def _as_slice(index: np.ndarray) -> slice | np.ndarray:
+    """``index`` as a slice when it is a run of consecutive integers, else unchanged."""
+    if index.size and np.array_equal(index, np.arange(index[0], index[0] + index.size)):
+        return slice(int(index[0]), int(index[0]) + index.size)
+    return index
+
+
+@jit
+def clamp_torque(tau, lower, upper, out):
+    """``out = clip(tau, lower, upper)`` with NaN as zero (an infinity goes to its limit), in one pass."""
+    for j in range(out.shape[0]):
+        x = tau[j]
+        out[j] = 0.0 if math.isnan(x) else min(max(x, lower[j]), upper[j])
 
 
 class SimRobot:
@@ -83,6 +101,11 @@ class SimRobot:
         self._quat = np.empty(4)
         self.qadr = np.array([self.model.joint(n).qposadr[0] for n in JOINT_NAMES])
         self.vadr = np.array([self.model.joint(n).dofadr[0] for n in JOINT_NAMES])
+        # The arm's joints as slices where they are contiguous (they are in the shipped scenes): a slice is a view,
+        # an index array a copy. The MjData arrays the step touches, as views kept (MjData never moves them).
+        self._qs, self._vs = _as_slice(self.qadr), _as_slice(self.vadr)
+        self._ctrl, self._qfrc_actuator = self.data.ctrl, self.data.qfrc_actuator
+        clamp_torque(np.zeros(7), -TORQUE_LIMIT_NM, TORQUE_LIMIT_NM, np.empty(7))  # compiled now, not at a step
         self._tau_applied_nm = np.zeros(7)
         self.tcp_site = self.model.site(TCP_SITE).id
         self.flange_site = self.model.site(FLANGE_SITE).id
@@ -214,19 +237,22 @@ class SimRobot:
         """Advance one control period with the overlay torque [N m] held; the seq advances by one."""
         # Clamped to the torque limits (an infinity to its limit), NaN to zero: nan_to_num and clip, without
         # their per-call overhead.
-        tau = np.minimum(np.maximum(np.asarray(tau_overlay_nm, dtype=float), self._torque_lower_nm), TORQUE_LIMIT_NM)
-        np.copyto(tau, 0.0, where=np.isnan(tau))
-        tau = self.delay(tau) if self.delay else tau
-        self.tau_commanded[:] = tau
+        tau = np.asarray(tau_overlay_nm, dtype=float)
+        if self.delay:
+            commanded = np.empty(7)
+            clamp_torque(tau, self._torque_lower_nm, TORQUE_LIMIT_NM, commanded)
+            self.tau_commanded[:] = self.delay(commanded)
+        else:
+            clamp_torque(tau, self._torque_lower_nm, TORQUE_LIMIT_NM, self.tau_commanded)
         if self._pending_perturbations:
             self._start_pending_perturbations()
         d, m = self.data, self.model
         # ctrlrange is the torque limit, and MuJoCo clamps the sum with its gravity compensation (jnt_actfrcrange).
-        d.ctrl[:] = tau
+        self._ctrl[:] = self.tau_commanded
         for _ in range(self.config.physics_substeps):
             self._apply_perturbation()
             mujoco.mj_step2(m, d)  # forces at the state mj_step1 prepared, then the integration
-            self._tau_applied_nm = d.qfrc_actuator[self.vadr]  # what the drives applied over this physics step
+            self._tau_applied_nm = self._qfrc_actuator[self._vs].copy()  # what the drives applied this physics step
             if self.friction:
                 self.friction.update(d.qvel[self.vadr])  # the loss enters the constraints mj_step1 builds
             mujoco.mj_step1(m, d)  # kinematics, contacts and passive forces at the new state
@@ -293,8 +319,8 @@ class SimRobot:
             seq=self.seq,
             stamp_ns=self.stamp_ns,
             source=SOURCE,
-            q_rad=d.qpos[self.qadr].tolist(),
-            dq_rad_s=d.qvel[self.vadr].tolist(),
+            q_rad=d.qpos[self._qs].tolist(),
+            dq_rad_s=d.qvel[self._vs].tolist(),
             tau_measured_nm=self._tau_applied_nm.tolist(),
             tau_commanded_nm=self.tau_commanded.tolist(),
             tau_external_nm=self._tau_external.tolist(),
