@@ -42,6 +42,10 @@ class ReplyPathBus(Bus):
     def __init__(self, bus: Bus, keys: Keys) -> None:
         self.bus, self.keys = bus, keys
         self._on_state: Callable[[str, bytes], None] | None = None
+        self.on_state_message: Callable[[RobotState], None] | None = None
+        """The controller node's step on a state object, where the composition gives it: the state the gateway
+        built is then not encoded and decoded again on the reply path (JSON keeps every float exactly, so the
+        command is the same)."""
         self._command: bytes | None = None
         self._held: list[tuple[Callable[[bytes], None], bytes]] = []
         self._answering = False
@@ -51,7 +55,10 @@ class ReplyPathBus(Bus):
         self._command = None
         self._answering = True
         try:
-            self._on_state(self.keys.state, encode(state))
+            if self.on_state_message is not None:
+                self.on_state_message(state)
+            else:
+                self._on_state(self.keys.state, encode(state))
         finally:
             self._answering = False
         return None if self._command is None else decode(self._command, JointTorqueCommand)
@@ -114,6 +121,8 @@ class Composition:
         self.reply_path = ReplyPathBus(bus, self.keys) if fri and "controller" in services else None
         self.controller = ControllerNode(self.reply_path or bus, config, pin_model=model) \
             if "controller" in services else None
+        if self.reply_path is not None:
+            self.reply_path.on_state_message = self.controller.on_state
         self.trajectory = None
         if "trajectory" in services:
             from services.trajectory.node import TrajectoryNode

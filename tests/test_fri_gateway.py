@@ -3,6 +3,7 @@
 import math
 
 import msgspec
+import numpy as np
 import pytest
 
 from common.config import FriConfig
@@ -408,3 +409,24 @@ def test_fri_config_is_validated():
         msgspec.convert({"external_torque_sign": 2}, FriConfig)
     with pytest.raises(msgspec.ValidationError):
         msgspec.convert({"port": 70000}, FriConfig)
+
+
+def test_published_poses_are_the_models_frame_placements():
+    """The flange and tool poses of the published state equal Pinocchio's full frame placements with the readable
+    quaternion conversion, over random joint positions (the gateway computes only those two frames)."""
+    import pinocchio as pin
+
+    from common.geometry import quat_from_matrix
+    from services.gateway.fri_core import PinocchioKinematics
+
+    kinematics = PinocchioKinematics()
+    data = kinematics.model.createData()
+    rng = np.random.default_rng(4)
+    for _ in range(300):
+        q = rng.uniform(-2.9, 2.9, 7)
+        poses = kinematics.poses(q.tolist())
+        pin.framesForwardKinematics(kinematics.model, data, q)
+        for frame, pose in zip(kinematics._frames, poses, strict=True):
+            placement = data.oMf[frame]
+            assert np.max(np.abs(np.subtract(pose.position_m, placement.translation))) <= 1e-15
+            assert np.max(np.abs(np.subtract(pose.quat_wxyz, quat_from_matrix(placement.rotation)))) <= 1e-15

@@ -499,3 +499,27 @@ def test_rotation_angle_between_is_the_norm_of_the_orientation_error():
     assert rotation_angle_between(q, q) == 0.0
     assert rotation_angle_between([0.0, 0.0, 0.0, 1.0], q) == pytest.approx(np.pi)  # half a turn
     assert rotation_angle_between(-q, q) == 0.0  # q and -q are one orientation
+
+
+def test_compiled_quat_from_rotation_equals_quat_from_matrix_on_every_branch():
+    """Random rotations, and rotations by nearly pi about each axis (the other three branches of Shepperd's method),
+    read from 3 x 3 and from 4 x 4 homogeneous matrices."""
+    from common.geometry import matrix_from_quat, quat_from_matrix
+    from common.rotation_kernel import quat_from_rotation
+
+    rng = np.random.default_rng(11)
+    rotations = [matrix_from_quat(rng.normal(size=4)) for _ in range(500)]
+    for axis in np.eye(3):
+        for angle in (np.pi, np.pi - 1e-3, np.pi - 0.5):
+            rotations.append(matrix_from_quat(np.r_[np.cos(angle / 2), np.sin(angle / 2) * axis]))
+    out = np.empty(4)
+    branches = set()
+    for R in rotations:
+        H = np.eye(4)
+        H[:3, :3] = R
+        expected = quat_from_matrix(R)
+        for matrix in (R, H):
+            quat_from_rotation(matrix, out)
+            assert np.max(np.abs(out - expected)) <= 1e-15, (R, out, expected)  # a few ulp: the norms differ
+        branches.add(int(np.argmax([np.trace(R), *np.diag(R)])))
+    assert branches == {0, 1, 2, 3}

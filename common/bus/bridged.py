@@ -30,7 +30,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from common.bus.base import Bus, Callback, Publisher, QueryHandler, key_matches
+from common.bus.base import Bus, Callback, Publisher, QueryHandler
 from common.bus.local import LocalBus
 
 OUTBOX_DRAIN_S = 1.0
@@ -192,7 +192,7 @@ class BridgedBus(LocalBus):
         self.remote.queryable(key, handler, remote_only=True)
 
     def get(self, key_expr: str, payload: bytes | None = None, timeout_s: float = 2.0) -> list[tuple[str, bytes, bool]]:
-        if not any(key_matches(key_expr, key) for key, _ in self._queryables):
+        if not self._answering(key_expr):
             return self.remote.get(key_expr, payload, timeout_s)
         if payload:
             self._send(self._remote_put(key_expr, True), payload)

@@ -21,6 +21,7 @@ class LocalBus(Bus):
         self._tokens: set[str] = set()
         self._queue: deque[tuple[str, bytes]] = deque()
         self._matching_cache: dict[str, list[Callback]] = {}
+        self._answering_cache: dict[str, list[tuple[str, QueryHandler]]] = {}
         self._delivering = False
         self.closed = False
 
@@ -59,16 +60,24 @@ class LocalBus(Bus):
 
     def queryable(self, key: str, handler: QueryHandler) -> None:
         self._queryables.append((key, handler))
+        self._answering_cache = {}
+
+    def _answering(self, key_expr: str) -> list[tuple[str, QueryHandler]]:
+        """The queryables ``key_expr`` reaches, in declaration order (matched once: a lockstep step gets the same
+        keys)."""
+        found = self._answering_cache.get(key_expr)
+        if found is None:
+            found = self._answering_cache[key_expr] = [(k, h) for k, h in self._queryables if key_matches(key_expr, k)]
+        return found
 
     def get(self, key_expr: str, payload: bytes | None = None, timeout_s: float = 2.0) -> list[tuple[str, bytes, bool]]:
         del timeout_s
         replies = []
-        for key, handler in self._queryables:
-            if key_matches(key_expr, key):
-                try:
-                    replies.append((key, handler(key, payload), True))
-                except ValueError as exc:
-                    replies.append((key, str(exc).encode(), False))
+        for key, handler in self._answering(key_expr):
+            try:
+                replies.append((key, handler(key, payload), True))
+            except ValueError as exc:
+                replies.append((key, str(exc).encode(), False))
         return replies
 
     def declare_token(self, key: str) -> None:
@@ -81,5 +90,6 @@ class LocalBus(Bus):
         self._subscribers.clear()
         self._matching_cache = {}
         self._queryables.clear()
+        self._answering_cache = {}
         self._tokens.clear()
         self.closed = True

@@ -77,8 +77,11 @@ class ControllerNode:
 
     def _on_state(self, key: str, payload: bytes) -> None:
         state = self.events.decode(payload, RobotState, key)
-        if state is None:
-            return
+        if state is not None:
+            self.on_state(state)
+
+    def on_state(self, state: RobotState) -> None:
+        """One robot state, decoded and checked already (``_on_state``, or the FRI reply path that built it)."""
         with self._lock:
             if self._last_command is not None and state.seq + RESTART_GAP < self._last_seq:
                 # The step count went back: the gateway restarted. Start again, bumpless, at the measured pose.

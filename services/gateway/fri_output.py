@@ -26,26 +26,32 @@ class Kinematics(Protocol):
 
 
 class PinocchioKinematics:
-    """Forward kinematics of the same model the controller uses (sites ``flange`` and ``tcp``)."""
+    """Forward kinematics of the same model the controller uses (sites ``flange`` and ``tcp``): the joint placements
+    once, then the two frames' placements only, each rotation turned into a quaternion by the compiled
+    ``common.rotation_kernel.quat_from_rotation`` (``common.geometry.quat_from_matrix``'s rules, tested equal)."""
 
     def __init__(self, tool=None) -> None:
         import numpy as np
         import pinocchio as pin
 
-        from common.geometry import quat_from_matrix
         from common.robot_model import FLANGE_SITE, TCP_SITE, load_pinocchio
+        from common.rotation_kernel import quat_from_rotation
 
-        self._np, self._pin, self._quat = np, pin, quat_from_matrix
+        self._np, self._pin, self._quat_into = np, pin, quat_from_rotation
         self.model = load_pinocchio(tool)
         self.data = self.model.createData()
         self._frames = (self.model.getFrameId(FLANGE_SITE), self.model.getFrameId(TCP_SITE))
+        self._q = np.empty(4)
+        quat_from_rotation(np.eye(4), self._q)  # compiled now, not at the first message
 
     def poses(self, q_rad: list[float]) -> tuple[Pose, Pose]:
-        self._pin.framesForwardKinematics(self.model, self.data, self._np.asarray(q_rad))
+        pin = self._pin
+        pin.forwardKinematics(self.model, self.data, self._np.asarray(q_rad))
         out = []
         for frame in self._frames:
-            oMf = self.data.oMf[frame]
-            out.append(Pose(oMf.translation.tolist(), self._quat(oMf.rotation).tolist()))
+            H = pin.updateFramePlacement(self.model, self.data, frame).homogeneous  # one conversion, not two
+            self._quat_into(H, self._q)  # reads the rotation block only
+            out.append(Pose(H[0:3, 3].tolist(), self._q.tolist()))
         return out[0], out[1]
 
 
