@@ -164,7 +164,10 @@ class FriConfig(Section, kw_only=True):
     event_interval_s: Annotated[float, Meta(ge=0.0)] = 1.0
     """A repeating warning (clamps, rejected datagrams) is sent at most this often, with a count of the rest."""
     spin_us: Annotated[float, Meta(ge=0.0, le=1000.0)] = 0.0
-    """Poll the socket for this long before blocking (an idle vCPU wakes slowly here); 0: block at once."""
+    """Read the socket in a loop from this long before the next monitoring message is due (the last one's arrival
+    plus the send period) until it comes, at most this long past its due time, instead of blocking: an idle vCPU
+    wakes 100-300 us late on a VM, and the reply would wait for it. Costs up to twice this much CPU per period;
+    0: block at once."""
     thread_priority: Annotated[int, Meta(ge=0, le=99)] = 0
     """1..99: run the UDP thread under SCHED_FIFO at this priority (needs CAP_SYS_NICE; an event says if refused);
     0: the normal scheduler. The thread blocks between datagrams, so it never starves the machine."""

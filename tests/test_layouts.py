@@ -454,3 +454,47 @@ def test_the_robot_process_batches_what_it_publishes_for_observers(tmp_path):
         remote.close()
         split.close()
         stack.stop()
+
+
+def test_fri_spin_reads_from_shortly_before_the_next_message_is_due_and_blocks_after_a_silence():
+    """``[fri] spin_us``: after a datagram the next is due one send period after its kernel arrival; the socket is
+    read in a loop from ``spin_us`` before that (a datagram waiting is taken at once); with nothing coming the loop
+    ends ``spin_us`` after the due time and the thread blocks, and after a silence nothing is due any more."""
+    import socket
+
+    import msgspec
+
+    from common.bus import LocalBus
+    from common.config import StackConfig
+    from services.composed import Composition
+    from tests.test_fri_gateway import MON_READY, monitoring
+    from tests.test_fri_processes import free_udp_port
+
+    config = msgspec.convert({"gateway": {"backend": "fri", "mode": "realtime"},
+                              "fri": {"bind_address": "127.0.0.1", "port": free_udp_port(), "spin_us": 300.0}},
+                             StackConfig)
+    bus = LocalBus()
+    node = Composition(bus, config).gateway
+    robot = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        assert node._due_ns is None
+        robot.sendto(monitoring(1, MON_READY), ("127.0.0.1", config.fri.port))
+        time.sleep(0.01)
+        node._cycle()
+        period_ns = int(node.core.robot.send_period_s * 1e9)
+        assert period_ns == 2_000_000  # the message's own send period
+        # Due one period after the kernel's arrival stamp, which was about 10 ms ago (the sleep), not after the read.
+        assert abs(node._due_ns - time.perf_counter_ns() - (period_ns - 10_000_000)) < 4_000_000
+        robot.sendto(monitoring(2, MON_READY), ("127.0.0.1", config.fri.port))
+        time.sleep(0.005)
+        got = node._receive()  # overdue by more than spin_us: read once, taken at once
+        assert got is not None and node.core.take_datagram(got[0], time.monotonic_ns(), 0)
+        assert node.core.robot.counter == 2
+        t0 = time.perf_counter()
+        assert node._receive() is None  # nothing comes: spin ends, then 0.2 s of blocking
+        assert 0.19 < time.perf_counter() - t0 < 1.0
+        assert node._due_ns is None
+    finally:
+        robot.close()
+        node.sock.close()
+        bus.close()

@@ -79,6 +79,8 @@ class FriGatewayNode:
         self._poll = select.poll()
         self._poll.register(self.sock, select.POLLIN)
         self._pending: tuple[bytes, tuple, int] | None = None
+        self._due_ns: int | None = None
+        """When the next monitoring message is due (perf_counter_ns), for ``[fri] spin_us``."""
         self._outbox: collections.deque = collections.deque()
         self._out_ready = threading.Event()
         self._out_dropped = 0
@@ -128,19 +130,44 @@ class FriGatewayNode:
     # -- UDP --------------------------------------------------------------------------------------------
 
     def _receive(self) -> tuple[bytes, tuple, int] | None:
-        """One datagram, its sender and its arrival time (time.time_ns() clock); None after 0.2 s without one."""
+        """One datagram, its sender and its arrival time (time.time_ns() clock); None after 0.2 s without one.
+
+        With ``spin_us``, the wait for the next monitoring message ends ``spin_us`` before it is due (the last one's
+        arrival plus the send period): from there the socket is read in a loop until it comes (at most ``spin_us``
+        past its due time), so the reply does not wait for an idle vCPU to wake (100-300 us on this kind of VM)."""
         spin_ns = int(self.cfg.spin_us * 1000)
-        end = time.perf_counter_ns() + spin_ns
+        if spin_ns and self._due_ns is not None:
+            wait_s = (self._due_ns - spin_ns - time.perf_counter_ns()) * 1e-9
+            if wait_s > 0.0:
+                select.select((self.sock,), (), (), wait_s)  # microsecond timeout (poll's is in whole ms)
+            end = max(self._due_ns, time.perf_counter_ns()) + spin_ns
+            while True:
+                got = self._read()
+                if got is not None:
+                    return got
+                if time.perf_counter_ns() >= end:
+                    break
         while True:
-            try:
-                data, anc, _, addr = self.sock.recvmsg(4096, stamps.ANCILLARY_BYTES)
-                return data, addr, stamps.arrival_ns(anc)
-            except (BlockingIOError, InterruptedError):
-                pass
-            if spin_ns and time.perf_counter_ns() < end:
-                continue
+            got = self._read()
+            if got is not None:
+                return got
             if not self._poll.poll(200):
+                self._due_ns = None  # a silence: nothing is due any more
                 return None
+
+    def _read(self) -> tuple[bytes, tuple, int] | None:
+        """A waiting datagram (and when the next is due), or None."""
+        try:
+            data, anc, _, addr = self.sock.recvmsg(4096, stamps.ANCILLARY_BYTES)
+        except (BlockingIOError, InterruptedError):
+            return None
+        arrived_ns = stamps.arrival_ns(anc)
+        if self.cfg.spin_us:
+            period_ns = int(self.core.robot.send_period_s * 1e9) if self.core.robot.send_period_s else \
+                self.cfg.default_send_period_ms * 1_000_000
+            # The kernel's arrival stamp on the perf_counter clock: due one period after it, not after this read.
+            self._due_ns = time.perf_counter_ns() - max(0, time.time_ns() - arrived_ns) + period_ns
+        return data, addr, arrived_ns
 
     def _newest(self, got: tuple[bytes, tuple, int]) -> tuple[tuple[bytes, tuple, int], int]:
         """After a stall several datagrams wait: answering old ones only delays the newest, so keep the newest
