@@ -217,16 +217,16 @@ class FtEstimator:
             dq = np.asarray(state.dq_rad_s, dtype=float)
             # The Coriolis pass also leaves the joint placements and Jacobians (what the frame Jacobian needs).
             C = pin.computeCoriolisMatrix(model, data, q, dq)
-            pin.updateFramePlacement(model, data, self.frame_id)
+            # The placement it returns: no lookup in data.oMf (which costs more than the update itself).
+            R = pin.updateFramePlacement(model, data, self.frame_id).rotation.copy()
             J = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
-            R = data.oMf[self.frame_id].rotation.copy()
             M = pin.crba(model, data, q)
             g = pin.computeGeneralizedGravity(model, data, q)
             return M, C, g, J, R
         pin.computeJointJacobians(model, data, q)
-        pin.updateFramePlacement(model, data, self.frame_id)
+        R = pin.updateFramePlacement(model, data, self.frame_id).rotation.copy()
         J = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
-        return (*self._no_dynamics, J, data.oMf[self.frame_id].rotation.copy())
+        return (*self._no_dynamics, J, R)
 
     def _estimate_reference(self, state: RobotState, dt: float, events: list[Event]) -> _Estimate:
         """The readable formulation: observer, mapping and output filters one after the other, in NumPy."""
