@@ -68,15 +68,23 @@ def bench_core(n: int) -> dict:
     mock = MockController(config)
     recorder = FriGatewayCore(config.fri)
     messages = []
+    tick_ns, take_ns = [], []  # fri-mock's own cycle while commanding: tick, and taking the gateway's reply
     t = 0
     while len(messages) < n:  # a session up to commanding, then n more messages
+        a = time.perf_counter_ns()
         data = mock.tick(t)
+        b = time.perf_counter_ns()
         mock.mark_sent(t)
         reply = recorder.on_datagram(data, t)
+        c = time.perf_counter_ns()
         if reply is not None:
             mock.on_datagram(reply, t + 100_000)
+        d = time.perf_counter_ns()
         if mock.session == 4:
             messages.append(data)
+            tick_ns.append(b - a)
+            if reply is not None:
+                take_ns.append(d - c)
         t += mock.period_ns
     core = FriGatewayCore(config.fri, PinocchioKinematics(config.tool))
     from common.codec import encode
@@ -94,7 +102,8 @@ def bench_core(n: int) -> dict:
         reply_ns.append(b - a)
         state_ns.append(c - b)
     return {"on_datagram": stats(np.asarray(reply_ns) * 1e-3), "state_and_encode": stats(np.asarray(state_ns) * 1e-3),
-            "message_bytes": len(messages[-1])}
+            "message_bytes": len(messages[-1]), "mock_tick": stats(np.asarray(tick_ns) * 1e-3),
+            "mock_take_reply": stats(np.asarray(take_ns) * 1e-3)}
 
 
 # -- 2. the reference: a raw UDP echo between two processes ---------------------------------------------------
@@ -273,6 +282,11 @@ def main(argv: list[str] | None = None) -> int:
           f"{core['message_bytes']} B each)")
     print(f"  on_datagram (decode, checks, reply)      median / p99 {fmt(core['on_datagram'])}")
     print(f"  state() + JSON encode, after the reply     median / p99 {fmt(core['state_and_encode'])}")
+    print("  fri-mock's own cycle, in process (what the emulated controller costs this machine per send period):")
+    print(f"    tick (close the cycle, walk the session, step the plant, build the message)  median / p99 "
+          f"{fmt(core['mock_tick'])}")
+    print(f"    take a reply (decode, validate)                                             median / p99 "
+          f"{fmt(core['mock_take_reply'])}")
     echo = bench_udp_echo(n // 2, args.period_ms * 1e-3)
     results["udp_echo_reference"] = echo
     priorities = [args.priority] if args.priority is not None else [0, 50]
