@@ -119,7 +119,9 @@ class Up:
         self.log = open(self.dir / "up.log", "wb")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "services.impctl", "up", "--layout", layout, "--mode", mode, "--port", str(self.port),
-             "--state-dir", str(self.dir / "state"), "--recordings", str(self.dir / "rec"), "--no-echo"],
+             "--state-dir", str(self.dir / "state"), "--recordings", str(self.dir / "rec"), "--no-echo",
+             # The split layout's realtime figure is asked for even where impctl up refuses it (fewer than 4 cores).
+             *(["--force"] if layout == "split" and mode == "realtime" else [])],
             env=child_env(), cwd=REPO, stdin=subprocess.DEVNULL, stdout=self.log, stderr=subprocess.STDOUT)
 
     def wait_ready(self, timeout_s: float = 150.0) -> None:

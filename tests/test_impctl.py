@@ -11,6 +11,7 @@ import os
 import queue
 import random
 import re
+import shutil
 import signal
 import socket
 import subprocess
@@ -485,3 +486,35 @@ def test_progress_line_and_summary():
     assert line.startswith("g1 [" + "#" * 8 + "-" * 22 + "]") and " 25.0% time" in line and "12.30 mm" in line
     done = TrajectoryStatus(goal_id="g1", state="timeout", time_elapsed_s=7.0, time_total_s=2.0, reason="3 mm off")
     assert render.progress_summary(done) == "goal g1 after 7.00 s (planned 2.00 s), error 0.00 mm, 0.0000 rad: 3 mm off"
+
+
+@pytest.mark.parametrize("cores, rate, argv, refused", [
+    (2, 1000.0, [], True),
+    (2, 500.0, [], False),  # a rate the split layout keeps on 2 cores
+    (2, 1000.0, ["--force"], False),
+    (8, 1000.0, [], False),
+])
+def test_split_realtime_at_1_khz_is_refused_on_a_small_machine(tmp_path, capsys, monkeypatch, cores, rate, argv, refused):
+    """On fewer than 4 cores the split layout's seven processes cannot keep a 1 kHz simulated clock: `impctl up`
+    refuses with one line saying why and what to do instead, before anything starts (--force starts it anyway)."""
+    from services.impctl import cmd_up
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cores)))
+    configs = tmp_path / "robots"
+    shutil.copytree(cmd_up.ROOT / "deploy" / "robots", configs)
+    text = (configs / "sim.toml").read_text()
+    (configs / "sim.toml").write_text(text.replace("[gateway]", f"[gateway]\ncontrol_rate_hz = {rate}", 1))
+    started = []
+    import services.impctl.supervisor as supervisor
+
+    monkeypatch.setattr(supervisor.Supervisor, "run", lambda self: started.append(self) or 0)
+    code = cli.main(["up", "--layout", "split", "--mode", "realtime", "--config-dir", str(configs), "--port",
+                     str(free_port()), "--foxglove-port", str(free_port()), "--state-dir", str(tmp_path / "state"),
+                     "--no-echo", *argv])
+    err = capsys.readouterr().err
+    if refused:
+        assert code == 1 and not started
+        assert err.count("\n") == 1 and "needs at least 4 cores and this machine gives 2" in err
+        assert "composed layout" in err and "--force" in err
+    else:
+        assert code == 0 and len(started) == 1, err

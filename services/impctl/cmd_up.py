@@ -38,6 +38,9 @@ def register(command) -> None:
     p.add_argument("--robot", choices=ROBOTS, default="sim", help="which robot: simulated, real (FRI) or the FRI emulator")
     p.add_argument("--address", metavar="IP", help="the robot controller's address (--robot fri): accept FRI from it only")
     p.add_argument("--fri-port", type=int, default=30200, help="UDP port of the FRI gateway (default: %(default)s)")
+    p.add_argument("--force", action="store_true",
+                   help="start even a launch this machine cannot keep at its rate (--layout split --mode realtime at "
+                        f">= {SPLIT_REALTIME_MAX_HZ_SMALL:g} Hz on fewer than {SPLIT_REALTIME_MIN_CORES} cores)")
     p.add_argument("--without", action="append", default=[], metavar="SERVICE",
                    help="leave this service of the compose file out (and what waits for it does not wait)")
     p.add_argument("--secure", action="store_true",
@@ -124,6 +127,27 @@ def interpolation_env(args: argparse.Namespace) -> dict[str, str]:
     env["IMP_FOXGLOVE_PORT"] = str(getattr(args, "foxglove_port", 8765))
     env["IMP_BUS_MODE"] = "peer"  # local processes share one loopback: peers talk directly
     return env
+
+
+#: The split layout in realtime runs seven processes, each control step crossing the router twice; on fewer cores than
+#: this it does not keep a simulated clock of this rate or more (2 cores: 460 steps/s at 1 kHz, 0 % of cycles fresh).
+SPLIT_REALTIME_MIN_CORES = 4
+SPLIT_REALTIME_MAX_HZ_SMALL = 1000.0
+
+
+def _check_split_realtime(args: argparse.Namespace, robot_config, mode: str) -> None:
+    """Refuse (unless ``--force``) a split realtime simulation this machine cannot keep at its rate."""
+    gateway = robot_config.gateway
+    if args.layout != "split" or mode != "realtime" or gateway.backend != "sim" or getattr(args, "force", False):
+        return
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if cores < SPLIT_REALTIME_MIN_CORES and gateway.control_rate_hz >= SPLIT_REALTIME_MAX_HZ_SMALL:
+        raise CliError(
+            f"--layout split --mode realtime at {gateway.control_rate_hz:g} Hz needs at least {SPLIT_REALTIME_MIN_CORES} "
+            f"cores and this machine gives {cores}: its seven processes would fall behind the clock (on 2 cores the "
+            "gateway reaches about 460 steps/s) and the watchdog would hold the arm. Use the composed layout (the "
+            "default), which keeps 1 kHz here; or a robot config with [gateway] control_rate_hz below "
+            f"{SPLIT_REALTIME_MAX_HZ_SMALL:g}; or --force to start it anyway")
 
 
 def secrets_dir(args: argparse.Namespace) -> Path:
@@ -256,6 +280,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     if args.detach:
         return _detach(args, state_dir)
     mode = args.mode or robot_config.gateway.mode
+    _check_split_realtime(args, robot_config, mode)
     options = UpOptions(prefix=f"{args.ns}/{args.name}", endpoint=env["IMP_ENDPOINT"], state_dir=state_dir,
                         duration_s=args.duration, start_timeout_s=args.start_timeout, json=args.json,
                         echo=not args.no_echo, description=f"{args.robot}, {mode}, {args.layout}")
