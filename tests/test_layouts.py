@@ -480,16 +480,23 @@ def test_fri_spin_reads_from_shortly_before_the_next_message_is_due_and_blocks_a
         assert node._due_ns is None
         robot.sendto(monitoring(1, MON_READY), ("127.0.0.1", config.fri.port))
         time.sleep(0.01)
-        node._cycle()
+        node._cycle()  # the first message: its send period is now known
         period_ns = int(node.core.robot.send_period_s * 1e9)
         assert period_ns == 2_000_000  # the message's own send period
-        # Due one period after the kernel's arrival stamp, which was about 10 ms ago (the sleep), not after the read.
-        assert abs(node._due_ns - time.perf_counter_ns() - (period_ns - 10_000_000)) < 4_000_000
+        sent_ns = time.perf_counter_ns()
         robot.sendto(monitoring(2, MON_READY), ("127.0.0.1", config.fri.port))
+        time.sleep(0.01)
+        read_ns = time.perf_counter_ns()
+        got = node._read()
+        assert got is not None and node.core.take_datagram(got[0], time.monotonic_ns(), 0)
+        # Due one period after the kernel's arrival stamp (between the send and the read, 10 ms before the read),
+        # not one period after the read.
+        assert sent_ns + period_ns - 1_000_000 <= node._due_ns <= read_ns + period_ns - 5_000_000
+        robot.sendto(monitoring(3, MON_READY), ("127.0.0.1", config.fri.port))
         time.sleep(0.005)
         got = node._receive()  # overdue by more than spin_us: read once, taken at once
         assert got is not None and node.core.take_datagram(got[0], time.monotonic_ns(), 0)
-        assert node.core.robot.counter == 2
+        assert node.core.robot.counter == 3
         t0 = time.perf_counter()
         assert node._receive() is None  # nothing comes: spin ends, then 0.2 s of blocking
         assert 0.19 < time.perf_counter() - t0 < 1.0
