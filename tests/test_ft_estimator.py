@@ -778,3 +778,24 @@ def test_asking_for_the_compiled_step_without_numba_is_an_error(monkeypatch):
     with pytest.raises(RuntimeError, match="needs numba"):
         core.FtEstimator(PIN, fast=True)
     assert not core.FtEstimator(PIN).fast  # the default falls back to the reference, and says so by ``fast``
+
+
+def test_one_estimator_switching_between_its_steps_mid_session_gives_the_same_estimates():
+    """Both steps step one state (the observer and the filter are views into the compiled step's array): an
+    estimator that alternates between them every 7 states, through a bias window, a gap and a cleared bias, gives
+    the estimates of one that never switches."""
+    states = _random_states(np.random.default_rng(5), 300, near_singular=False)
+    steady, switching = FtEstimator(PIN, fast=True), FtEstimator(PIN, fast=True)
+    for estimator in (steady, switching):
+        estimator.submit(FtZero(seq=30, window_s=0.02))
+        estimator.submit(FtZero(seq=250, clear=True))
+    worst = 0.0
+    for k, state in enumerate(states):
+        switching.fast = (k // 7) % 2 == 0
+        a, b = steady.step(state).wrench, switching.step(state).wrench
+        for name in ("wrench_tool_base", "wrench_tool_tool", "wrench_raw_tool_base", "bias_tool_base", "tau_external_nm"):
+            x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+            worst = max(worst, float(np.max(np.abs(x - y))) / max(1.0, float(np.max(np.abs(x)))))
+        assert a.bias_seq == b.bias_seq
+    assert worst <= 1e-12
+    assert any(steady.bias_tool_base) is False and steady.bias_seq == 251

@@ -109,10 +109,11 @@ class FtEstimator:
         p = self.params
         self._time_constants_s = np.array([p.filter_force_s] * 3 + [p.filter_torque_s] * 3)
         self._observer_runs = p.torque_source == "observer" or p.observer_beside_robot
-        self.observer = MomentumObserver(pin_model.nv)
-        self.filter = LowPass(6)
-        # The compiled step's state and settings (see kernel.py for the layouts).
+        # The estimator's state, one array (layout: kernel.W_*) stepped by the compiled step, and by the readable one
+        # through the observer's and the filter's views into it.
         self._work = np.zeros((kernel.WORK_ROWS, max(pin_model.nv, 6)))
+        self.observer = MomentumObserver(pin_model.nv, self._work[kernel.W_P:kernel.W_FLAGS + 1])
+        self.filter = LowPass(6, self._work[kernel.W_FILTER, :6], self._work[kernel.W_FLAGS, 1:2])
         self._out = np.zeros(kernel.out_size(pin_model.nv))
         self._kernel_params = np.array([p.observer_gain_1_s, p.damping_sigma_start, p.damping_max, p.deadband_force_n,
                                         p.deadband_torque_nm, p.torque_source == "robot", self._observer_runs,
@@ -138,10 +139,7 @@ class FtEstimator:
 
     def reset(self) -> None:
         """Start afresh (a restarted gateway): observer, filter, bias and timing."""
-        self.observer.reset()
-        self.filter.reset()
-        self._work[:] = 0.0
-        self.bias_tool_base = np.zeros(6)
+        self._work[:] = 0.0  # the observer, the filter and the bias
         self.bias_seq = 0
         self._zero: _ZeroWindow | None = None
         self._last_seq: int | None = None
@@ -182,9 +180,7 @@ class FtEstimator:
     def _set_bias(self, bias: np.ndarray, state: RobotState, events: list[Event], what: str) -> None:
         # The filter holds (raw - old bias): shift it so the output takes the new bias at once, without a ramp.
         self.filter.value += self.bias_tool_base - bias
-        self._work[kernel.W_FILTER, :6] += self.bias_tool_base - bias
-        self._work[kernel.W_BIAS, :6] = bias
-        self.bias_tool_base = bias
+        self.bias_tool_base[:] = bias
         self.bias_seq = state.seq
         f, t = bias[:3], bias[3:]
         events.append(Event(level="info", code="ft_zeroed", seq=state.seq, stamp_ns=state.stamp_ns, source=SOURCE,
@@ -206,7 +202,11 @@ class FtEstimator:
     def _reanchor(self) -> None:
         """Keep the estimate, restart the momentum balance (after a gap in the states)."""
         self.observer.reanchor()
-        self._work[kernel.W_FLAGS, 0] = 0.0
+
+    @property
+    def bias_tool_base(self) -> np.ndarray:
+        """The bias taken off the raw wrench [N, N m] (base axes, about the TCP): a view of the state."""
+        return self._work[kernel.W_BIAS, :6]
 
     def _dynamics(self, state: RobotState) -> tuple:
         """Pinocchio's terms at ``state``: M (upper triangle), C, g (zeros when the observer is off), the TCP's

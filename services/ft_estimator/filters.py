@@ -13,11 +13,21 @@ class LowPass:
     Exact for any ``dt``, so the measured sample time is used. Starts at the first input (no start-up ramp).
     """
 
-    def __init__(self, size: int) -> None:
-        self.value = np.zeros(size)
-        self.started = False
+    def __init__(self, size: int, value: np.ndarray | None = None, started: np.ndarray | None = None) -> None:
+        """``value`` (``size``) and ``started`` (1, nonzero once started): where the filter's state lives (views into
+        a larger state array), else arrays of its own."""
+        self.value = np.zeros(size) if value is None else value
+        self._started = np.zeros(1) if started is None else started
         self._blend_for: tuple[float, bytes] | None = None
         self._blend = np.ones(size)
+
+    @property
+    def started(self) -> bool:
+        return bool(self._started[0])
+
+    @started.setter
+    def started(self, on: bool) -> None:
+        self._started[0] = 1.0 if on else 0.0
 
     def reset(self) -> None:
         self.value[:] = 0.0

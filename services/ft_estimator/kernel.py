@@ -104,9 +104,10 @@ def damped_wrench(J, tau, sigma_start, damping_max, out):
 
 # -- the whole numeric step as one kernel ----------------------------------------------------------------------
 
-#: ``work`` rows (n = nv columns): the observer's last momentum and beta, its estimate, the filter's value
-#: (6 used), the bias (6 used), and flags [momentum balance anchored, filter started].
-W_P, W_BETA, W_TAU_OBS, W_FILTER, W_BIAS, W_FLAGS = range(6)
+#: ``work`` rows (n = nv columns): the observer's last momentum and beta, its estimate, flags [momentum balance
+#: anchored, filter started], the filter's value (6 used) and the bias (6 used). The readable step's observer
+#: holds rows 0-3 as its state and its filter the value and flag, so both steps step one state.
+W_P, W_BETA, W_TAU_OBS, W_FLAGS, W_FILTER, W_BIAS = range(6)
 WORK_ROWS = 6
 #: ``params``: observer gain K [1/s], sigma_start, damping_max, deadband force [N], deadband torque [N m],
 #: torque from the robot (1) or the observer (0), observer runs (1/0), filter time constants force, torque [s].

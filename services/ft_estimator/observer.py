@@ -26,13 +26,16 @@ import numpy as np
 
 
 class MomentumObserver:
-    """One joint-space observer; ``update`` once per robot state, in order."""
+    """One joint-space observer; ``update`` once per robot state, in order.
 
-    def __init__(self, nv: int) -> None:
+    Its numbers live in ``state`` when given (rows: last momentum, last beta, estimate, and the flag "anchored" in
+    row 3, column 0; e.g. views into the FT estimator's one state array, which the compiled step updates too), else
+    in an array of its own."""
+
+    def __init__(self, nv: int, state: np.ndarray | None = None) -> None:
         self.nv = nv
-        self.tau_external_nm = np.zeros(nv)
-        self._p_prev: np.ndarray | None = None
-        self._beta_prev: np.ndarray | None = None
+        self._state = np.zeros((4, nv)) if state is None else state
+        self._p_prev, self._beta_prev, self.tau_external_nm = self._state[0, :nv], self._state[1, :nv], self._state[2, :nv]
 
     def reset(self) -> None:
         """Forget everything: the estimate restarts from zero."""
@@ -41,18 +44,18 @@ class MomentumObserver:
 
     def reanchor(self) -> None:
         """Keep the estimate but start the momentum balance afresh (after a gap in the states)."""
-        self._p_prev = None
-        self._beta_prev = None
+        self._state[3, 0] = 0.0
 
     def update(self, momentum: np.ndarray, beta: np.ndarray, tau_nm: np.ndarray, dt_s: float, gain_1_s: float) -> np.ndarray:
         """Advance by one step of ``dt_s`` [s]; ``momentum`` = M(q) dq and ``beta`` = g - C^T dq at the new state.
 
         Returns the estimate [N m] (the same array every call: copy it to keep it).
         """
-        if self._p_prev is not None and dt_s > 0.0:
+        if self._state[3, 0] != 0.0 and dt_s > 0.0:
             blend = -math.expm1(-gain_1_s * dt_s)
             residual = (momentum - self._p_prev) / dt_s - tau_nm + self._beta_prev
             self.tau_external_nm += blend * (residual - self.tau_external_nm)
-        self._p_prev = momentum.copy()
-        self._beta_prev = beta.copy()
+        self._p_prev[:] = momentum
+        self._beta_prev[:] = beta
+        self._state[3, 0] = 1.0
         return self.tau_external_nm
