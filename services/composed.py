@@ -19,7 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from common.bus import Bus, LocalBus
-from common.codec import InvalidMessage, decode, encode
+from common.codec import InvalidMessage, decode
 from common.config import StackConfig
 from common.events import EventSink
 from common.keys import Keys
@@ -34,18 +34,15 @@ ROBOT_SERVICES = ("controller", "trajectory", "ft_estimator")
 
 class ReplyPathBus(Bus):
     """The bus as the controller node sees it inside the FRI gateway's reply path (the gateway's ``ReplyPath``):
-    its subscription to the robot state is kept here instead of subscribed (the gateway calls ``answer`` with each
-    state before replying), and what it publishes is held until ``release``, after the reply, so that no other
-    core runs before the reply is sent; its command is also kept, for that reply. Everything else goes to the bus
-    unchanged."""
+    its subscription to the robot state is not made (the gateway calls ``answer`` with each state before replying,
+    which hands the state object to the node's step: it is not encoded and decoded again on the reply path), and
+    what it publishes is held until ``release``, after the reply, so that no other core runs before the reply is
+    sent; its command is also kept, for that reply. Everything else goes to the bus unchanged."""
 
     def __init__(self, bus: Bus, keys: Keys) -> None:
         self.bus, self.keys = bus, keys
-        self._on_state: Callable[[str, bytes], None] | None = None
         self.on_state_message: Callable[[RobotState], None] | None = None
-        """The controller node's step on a state object, where the composition gives it: the state the gateway
-        built is then not encoded and decoded again on the reply path (JSON keeps every float exactly, so the
-        command is the same)."""
+        """The controller node's step on a state object (``ControllerNode.on_state``), set by the composition."""
         self._command: bytes | None = None
         self._held: list[tuple[Callable[[bytes], None], bytes]] = []
         self._answering = False
@@ -55,10 +52,7 @@ class ReplyPathBus(Bus):
         self._command = None
         self._answering = True
         try:
-            if self.on_state_message is not None:
-                self.on_state_message(state)
-            else:
-                self._on_state(self.keys.state, encode(state))
+            self.on_state_message(state)
         finally:
             self._answering = False
         return None if self._command is None else decode(self._command, JointTorqueCommand)
@@ -84,9 +78,7 @@ class ReplyPathBus(Bus):
         return put_or_hold
 
     def subscribe(self, key_expr: str, callback, *, latest_only: bool = False) -> None:
-        if key_expr == self.keys.state:
-            self._on_state = callback
-        else:
+        if key_expr != self.keys.state:  # the states come through ``answer``
             self.bus.subscribe(key_expr, callback, latest_only=latest_only)
 
     def queryable(self, key: str, handler) -> None:

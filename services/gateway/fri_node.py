@@ -156,7 +156,7 @@ class FriGatewayNode:
                 return None
 
     def _read(self) -> tuple[bytes, tuple, int] | None:
-        """A waiting datagram (and when the next is due), or None."""
+        """A waiting datagram, its sender and its arrival time, or None; notes when the next one is due."""
         try:
             data, anc, _, addr = self.sock.recvmsg(4096, stamps.ANCILLARY_BYTES)
         except (BlockingIOError, InterruptedError):
@@ -174,15 +174,14 @@ class FriGatewayNode:
         of those from the same sender and count the others."""
         dropped = 0
         while True:
-            try:
-                data, anc, _, addr = self.sock.recvmsg(4096, stamps.ANCILLARY_BYTES)
-            except (BlockingIOError, InterruptedError):
+            newer = self._read()
+            if newer is None:
                 return got, dropped
-            if addr == got[1]:
+            if newer[1] == got[1]:
                 dropped += 1
-                got = (data, addr, stamps.arrival_ns(anc))
+                got = newer
             else:
-                self._pending = (data, addr, stamps.arrival_ns(anc))  # another sender: handled next
+                self._pending = newer  # another sender: handled next
                 return got, dropped
 
     def _loop(self) -> None:
