@@ -235,9 +235,9 @@ class SimRobot:
 
     def step(self, tau_overlay_nm: np.ndarray) -> None:
         """Advance one control period with the overlay torque [N m] held; the seq advances by one."""
-        # Clamped to the torque limits (an infinity to its limit), NaN to zero: nan_to_num and clip, without
-        # their per-call overhead.
-        tau = np.asarray(tau_overlay_nm, dtype=float)
+        # Clamped to the torque limits (an infinity to its limit), NaN to zero, in one compiled pass; contiguous
+        # float64 always, so no other argument layout can make numba compile again during a run.
+        tau = np.ascontiguousarray(tau_overlay_nm, dtype=float)
         if self.delay:
             commanded = np.empty(7)
             clamp_torque(tau, self._torque_lower_nm, TORQUE_LIMIT_NM, commanded)
