@@ -190,7 +190,7 @@ def record_trajectory(n: int) -> dict:
     ctrl.law.compute = recording_compute
     start = sim.state().pose_tool_base
     schedule: dict[int, PoseReference] = {}
-    states, sim_ns = [], []
+    states, sim_ns, torques = [], [], []
     tau = np.zeros(7)
     for k in range(n):
         if k % 1000 == 100:
@@ -201,11 +201,12 @@ def record_trajectory(n: int) -> dict:
         state = sim.state()
         states.append(state)
         tau = np.asarray(ctrl.step(state).command.tau_nm)
+        torques.append(tau)
         t0 = time.perf_counter_ns()
         sim.step(tau)
         sim_ns.append(time.perf_counter_ns() - t0)
     return {"pin_model": pin_model, "params": params, "states": states, "law_calls": law_calls,
-            "schedule": schedule, "sim_step_ns": sim_ns}
+            "schedule": schedule, "sim_step_ns": sim_ns, "torques": torques, "final_q": sim.state().q_rad}
 
 
 def bench_tick(ticks: int, warm: int) -> dict:
@@ -282,7 +283,8 @@ def bench_tick(ticks: int, warm: int) -> dict:
         for state in states:
             q, dq = np.asarray(state.q_rad), np.asarray(state.dq_rad_s)
             t0 = clock()
-            terms_law.model_terms(q, dq, True, True, True)
+            terms_law.model_terms(q, dq, True, traj["params"].coriolis_compensation,
+                                     traj["params"].gravity_compensation)
             terms_ns.append(clock() - t0)
     ctrl = controller(fast=False)
     outputs = iter([copy.deepcopy(out) for _, _, out in traj["law_calls"]])
@@ -309,20 +311,28 @@ def bench_tick(ticks: int, warm: int) -> dict:
             enc_state_ns.append(t1 - t0)
             dec_cmd_ns.append(t2 - t1)
 
-    # mujoco.mj_step of the same model, on the recorded trajectory (state and torque set outside the timing).
+    # mujoco.mj_step of the same model on the recorded trajectory (state and torque set outside the timing),
+    # interleaved with SimRobot.step replaying the recorded torques, so that both see the same machine and caches.
     import mujoco
 
     sim = SimRobot()
     model, data = sim.model, sim.data
-    mj_ns = []
+    plant = SimRobot()
+    mj_ns, plant_ns = [], []
     with quiet_gc():
-        for state in states:
+        for state, tau in zip(states, traj["torques"], strict=True):
             data.qpos[sim.qadr] = state.q_rad
             data.qvel[sim.vadr] = state.dq_rad_s
             data.ctrl[:] = state.tau_measured_nm
             t0 = clock()
             mujoco.mj_step(model, data)
-            mj_ns.append(clock() - t0)
+            t1 = clock()
+            plant.step(tau)
+            t2 = clock()
+            mj_ns.append(t1 - t0)
+            plant_ns.append(t2 - t1)
+    # The replay is the recorded session itself (MuJoCo is deterministic): the plant stepped the same states.
+    assert plant.state().q_rad == traj["final_q"], "the plant's replay left the recorded trajectory"
 
     cut = slice(warm, None)
     law_cut = slice(len(traj["law_calls"]) - ticks, None)
@@ -332,7 +342,8 @@ def bench_tick(ticks: int, warm: int) -> dict:
         "timer_overhead_ns": float(np.median(timer)),
         "controller_step": stats_us(step_ns[cut]),
         "mj_step": stats_us(mj_ns[cut]),
-        "sim_robot_step": stats_us(traj["sim_step_ns"][cut]),
+        "sim_robot_step": stats_us(plant_ns[cut]),
+        "sim_robot_step_closed_loop": stats_us(traj["sim_step_ns"][cut]),
         "law_compute": stats_us(law_ns[law_cut]),
         "law_reference": stats_us(law_ref_ns[law_cut]),
         "law_compiled": FastImpedanceLaw(traj["pin_model"], self_check=False).compiled,
@@ -439,9 +450,11 @@ def print_tick(r: dict) -> None:
           _aim(step["median_us"] <= 3 * mj_med and step["p99_us"] <= 10 * mj_med, "med <= 3x, p99 <= 10x"))
     t.row("SimRobot.step (gateway plant step)", fmt_us(r["sim_robot_step"]), "mujoco.mj_step (same model)",
           fmt_us(mj), ratio(r["sim_robot_step"], mj), _aim(r["sim_robot_step"]["median_us"] <= 2 * mj_med, "med <= 2x"))
+    t.row("  in the closed loop (after each controller step)", fmt_us(r["sim_robot_step_closed_loop"]),
+          "mujoco.mj_step (same model)", fmt_us(mj), ratio(r["sim_robot_step_closed_loop"], mj))
     t.row("  readable step (fast=False, the tests' oracle)", fmt_us(r["readable_step"]), "ImpedanceController.step",
           fmt_us(step), ratio(r["readable_step"], step))
-    t.row("  Pinocchio terms (J, M^-1, g, C dq + g)", fmt_us(r["model_terms"]), "ImpedanceController.step",
+    t.row("  Pinocchio terms (J, M^-1, C dq: default options)", fmt_us(r["model_terms"]), "ImpedanceController.step",
           fmt_us(step), share(r["model_terms"], step))
     law_name = "FastImpedanceLaw" if r["law_compiled"] else "FastImpedanceLaw (NO numba: reference)"
     t.row(f"  law alone: {law_name}.compute", fmt_us(r["law_compute"]), "readable step", fmt_us(r["readable_step"]),
@@ -466,6 +479,8 @@ def print_tick(r: dict) -> None:
     other_load_note(r)
     note("node work = decode state + step + encode command + encode status, timed as one span; "
          f"timer overhead {r['timer_overhead_ns']:.0f} ns per span (not subtracted)")
+    note("SimRobot.step replays the session's torques, each step timed right after the mj_step reference's, so both "
+         "see the same machine and caches; in the closed loop it runs after a (readable, recording) controller step")
 
 
 # -- 2. lockstep throughput ----------------------------------------------------------------------------

@@ -128,15 +128,26 @@ def test_a_kernel_that_differs_from_the_reference_is_refused(monkeypatch):
 
 def test_symmetric_sqrt_squares_back_and_matches_eigh():
     rng = np.random.default_rng(11)
+    cases = []
     for scale in (1e-3, 1.0, 1e6):
-        B = rng.normal(size=(6, 6))
-        A = scale * (B @ B.T + 1e-3 * np.eye(6))
-        out = np.empty((6, 6))
+        for _ in range(40):
+            B = rng.normal(size=(6, 6))
+            cases.append(scale * (B @ B.T + 1e-3 * np.eye(6)))
+        B[:, 0] *= 1e-5  # one direction far stiffer than the rest, as near a singularity
+        cases.append(scale * (B @ B.T + 1e-9 * np.eye(6)))
+        cases += [scale * np.eye(6), np.diag(scale * rng.uniform(1.0, 2.0, 6))]  # repeated eigenvalues, diagonal
+        B = rng.normal(size=(6, 3))
+        cases.append(scale * (B @ B.T))  # rank 3: three zero eigenvalues
+    cases.append(np.zeros((6, 6)))
+    out = np.empty((6, 6))
+    for A in cases:
         kernel.symmetric_sqrt(A, out)
         w, V = np.linalg.eigh(A)
-        ref = (V * np.sqrt(w)) @ V.T
-        assert np.max(np.abs(out - ref)) <= 1e-12 * np.max(np.abs(ref)) * np.linalg.cond(A) ** 0.5
-        assert np.max(np.abs(out @ out - A)) <= 1e-12 * np.max(np.abs(A))
+        ref = (V * np.sqrt(np.maximum(w, 0.0))) @ V.T
+        size = max(np.max(np.abs(ref)), 1e-300)
+        condition = min(np.linalg.cond(A), 1e16) ** 0.5 if A.any() else 1.0
+        assert np.max(np.abs(out - ref)) <= 1e-12 * size * condition
+        assert np.max(np.abs(out @ out - A)) <= 1e-12 * max(np.max(np.abs(A)), 1e-300)
         np.testing.assert_array_equal(out, out.T)
 
 
@@ -204,10 +215,37 @@ def test_without_numba_the_controller_runs_the_reference_with_the_same_torques(m
     compiled = _closed_loop_torques(300)
     # The controller's calls match the types compiled at construction: no compile can stall a control step.
     for function in (kernel.impedance_torque, kernel.slerp_into, kernel.torque_guard):
-        assert len(function.signatures) == 1, function.signatures
+        assert len(function.signatures) == 1, (function, function.signatures)
     monkeypatch.setattr(kernel, "COMPILED", False)  # as when numba cannot be imported
     with caplog.at_level("WARNING"):
         reference = _closed_loop_torques(300)
     assert "reference impedance law" in caplog.text
     assert np.max(np.abs(compiled)) > 1.0  # the arm was driven
     assert np.max(np.abs(compiled - reference)) <= 1e-12 * np.max(np.abs(reference))
+
+
+def test_model_terms_leave_out_no_term_they_skip():
+    """computeMinverse leaves the joint Jacobians and placements exactly as computeJointJacobians does (so the
+    terms skip that pass), and C dq from the gravity-free arm is nle - g of the real one."""
+    rng = np.random.default_rng(23)
+    data = MODEL.createData()
+    for _ in range(20):
+        q, dq = rng.uniform(-2.5, 2.5, MODEL.nv), rng.uniform(-2.0, 2.0, MODEL.nv)
+        pin.computeMinverse(MODEL, data, q)
+        J_minv, oMi_minv = data.J.copy(), [m.homogeneous.copy() for m in data.oMi]
+        pin.computeJointJacobians(MODEL, data, q)
+        np.testing.assert_array_equal(J_minv, data.J)
+        for a, b in zip(oMi_minv, data.oMi, strict=True):
+            np.testing.assert_array_equal(a, b.homogeneous)
+        for need_minv in (True, False):
+            J, _, coriolis_nm, g, oMf = FAST.model_terms(q, dq, need_minv, True, True)
+            pin.computeJointJacobians(MODEL, data, q)
+            pin.updateFramePlacements(MODEL, data)
+            np.testing.assert_array_equal(J, pin.getFrameJacobian(MODEL, data, FAST.frame_id, pin.LOCAL_WORLD_ALIGNED))
+            np.testing.assert_array_equal(oMf.homogeneous, data.oMf[FAST.frame_id].homogeneous)
+            g_ref = pin.computeGeneralizedGravity(MODEL, data, q).copy()
+            np.testing.assert_array_equal(g, g_ref)
+            c_ref = pin.nonLinearEffects(MODEL, data, q, dq) - g_ref
+            assert np.max(np.abs(coriolis_nm - c_ref)) <= 1e-12 * (1.0 + np.max(np.abs(g_ref)))
+        _, _, c0, g0, _ = FAST.model_terms(q, dq, True, False, False)
+        assert not c0.any() and not g0.any()

@@ -377,13 +377,12 @@ class ImpedanceController:
             t[sk.T_APPLIED[0]:sk.T_APPLIED[1]] = state.tau_commanded_nm
         if self._wrench.frame == "tool":
             t[sk.T_WRENCH[0]:sk.T_WRENCH[1]] = wrench_target
-        coriolis = options & sk.O_CORIOLIS
-        J, Minv, nle, g, oMf = self.law.model_terms(q, dq, self._need_minv, coriolis,
-                                                    coriolis or options & sk.O_GRAVITY)
+        J, Minv, coriolis_nm, g, oMf = self.law.model_terms(q, dq, self._need_minv, options & sk.O_CORIOLIS,
+                                                            options & sk.O_GRAVITY)
         s = self._step_params
         s[sk.P_DT] = dt
         s[sk.P_GUARD_STEP] = p.torque_rate_limit_nm_s * max(rate_dt, 0.0)
-        flags = sk.control_step(J, Minv, nle, g, oMf.homogeneous, q, dq, self._state, t, s, self._limits, options,
+        flags = sk.control_step(J, Minv, coriolis_nm, g, oMf.homogeneous, q, dq, self._state, t, s, self._limits, options,
                                 self._out)
         out, st = self._out.tolist(), self._state.tolist()
         causes = []

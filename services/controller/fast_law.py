@@ -2,7 +2,7 @@
 
 ``FastImpedanceLaw.compute`` takes the same arguments and returns the same ``LawOutput`` as the reference
 ``ImpedanceLaw.compute`` (``services/controller/law.py``), equal to it to rounding (tests/test_fast_law.py).
-Per call it makes only the Pinocchio calls the options need (Jacobian, ``M^-1``, ``g``, ``C dq + g``) and
+Per call it makes only the Pinocchio calls the options need (Jacobian, ``M^-1``, ``g``, ``C dq``) and
 one kernel call (``services/controller/kernel.py``) that writes into a preallocated buffer.
 
 A compiled path must never silently differ: at construction the kernel is checked against the reference
@@ -44,6 +44,11 @@ class FastImpedanceLaw(ImpedanceLaw):
         self._zero6 = np.zeros(6)
         self._zero_nv = np.zeros(self.nv)
         self._zero_nn = np.zeros((self.nv, self.nv))
+        # The same arm without gravity: its nonlinear effects are C(q, dq) dq alone, one recursion instead of
+        # two (C dq + g, then g) for the Coriolis compensation.
+        self._model_no_gravity = model.copy()
+        self._model_no_gravity.gravity.linear = np.zeros(3)
+        self._data_no_gravity = self._model_no_gravity.createData()
         if self.compiled and self_check:
             self.check_against_reference()
             kernel.warm_up()
@@ -64,8 +69,7 @@ class FastImpedanceLaw(ImpedanceLaw):
                                    q_nullspace_rad, gains)
         inertia = gains.damping_design == "inertia"
         dynamic = gains.nullspace_projector == "dynamic"
-        J, Minv, nle, g, oMf = self.model_terms(q, dq, inertia or dynamic, gains.coriolis,
-                                                gains.coriolis or gains.gravity)
+        J, Minv, coriolis_nm, g, oMf = self.model_terms(q, dq, inertia or dynamic, gains.coriolis, gains.gravity)
         s = self._scalars
         s[kernel.SCALAR_KN] = gains.stiffness_nullspace
         s[kernel.SCALAR_ZN] = gains.damping_factor_nullspace
@@ -74,7 +78,7 @@ class FastImpedanceLaw(ImpedanceLaw):
         s[kernel.SCALAR_CLAMP_R] = gains.error_clamp_rotational_rad
         has_twist = twist_ref_base is not None
         kernel.impedance_torque(
-            J, Minv, nle, g, oMf.translation, oMf.rotation, q, dq,
+            J, Minv, coriolis_nm, oMf.translation, oMf.rotation, q, dq,
             position_ref_base_m, quat_ref_base_wxyz, twist_ref_base if has_twist else self._zero6, wrench_cmd_base,
             q_nullspace_rad, gains.stiffness, gains.damping_factor, s, inertia, dynamic, gains.coriolis, has_twist,
             self._out,
@@ -85,20 +89,24 @@ class FastImpedanceLaw(ImpedanceLaw):
             out[32:38],
         )
 
-    def model_terms(self, q: np.ndarray, dq: np.ndarray, need_minv: bool, need_nle: bool, need_g: bool):
-        """Pinocchio's terms for one step, each only when asked: ``(J, M^-1, C dq + g, g, oMf)``, zeros for
-        those not asked (``J`` in LOCAL_WORLD_ALIGNED; ``M^-1`` with only its upper triangle filled)."""
+    def model_terms(self, q: np.ndarray, dq: np.ndarray, need_minv: bool, need_coriolis: bool, need_g: bool):
+        """Pinocchio's terms for one step, each only when asked: ``(J, M^-1, C dq, g, oMf)``, zeros for those not
+        asked (``J`` in LOCAL_WORLD_ALIGNED; ``M^-1`` with only its upper triangle filled)."""
         model, data = self.model, self.data
-        # computeMinverse runs first: it refills the joint Jacobians, which computeJointJacobians then leaves
-        # exactly as the reference law sees them.
-        Minv = pin.computeMinverse(model, data, q) if need_minv else self._zero_nn
-        pin.computeJointJacobians(model, data, q)
+        if need_minv:
+            # computeMinverse fills the joint placements and Jacobians as computeJointJacobians does (bit for
+            # bit: tests/test_fast_law.py), so that second pass over the chain is left out.
+            Minv = pin.computeMinverse(model, data, q)
+        else:
+            Minv = self._zero_nn
+            pin.computeJointJacobians(model, data, q)
         oMf = pin.updateFramePlacement(model, data, self.frame_id)  # returns the TCP placement: no oMf lookup
         J = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
         # g is copied: the caller may keep it, and Pinocchio reuses its buffer.
         g = pin.computeGeneralizedGravity(model, data, q).copy() if need_g else self._zero_nv
-        nle = pin.nonLinearEffects(model, data, q, dq) if need_nle else self._zero_nv
-        return J, Minv, nle, g, oMf
+        coriolis_nm = (pin.nonLinearEffects(self._model_no_gravity, self._data_no_gravity, q, dq) if need_coriolis
+                       else self._zero_nv)
+        return J, Minv, coriolis_nm, g, oMf
 
     # -- the construction check -------------------------------------------------------------------
 

@@ -2,14 +2,15 @@
 
 The same equations as ``services/controller/law.py`` (the readable reference, see its docstring), written
 as loops over the 6x7 Jacobian so that numba compiles them into one call without temporaries. Pinocchio
-still computes every kinematic and dynamic quantity (``J``, ``M^-1``, ``g``, ``C dq + g``); the kernel only
+still computes every kinematic and dynamic quantity (``J``, ``M^-1``, ``C dq``); the kernel only
 combines them. Where the reference calls LAPACK it uses closed, exact-in-exact-arithmetic forms of the
 same quantities:
 
 - ``Lambda = (J M^-1 J^T + eps I)^-1`` and the static projector's ``(J J^T + eps I)^-1 J tau_0`` by a
   Cholesky factorisation (both matrices are symmetric positive definite by construction);
-- ``Lambda^1/2`` by cyclic Jacobi rotations on the 6x6 ``Lambda`` (eigenvalues and vectors to working
-  precision, as ``numpy.linalg.eigh``).
+- ``Lambda^1/2`` from the eigen-decomposition of the 6x6 ``Lambda`` by Householder tridiagonalisation and implicit
+  QL steps (eigenvalues and vectors to working precision, as ``numpy.linalg.eigh``; 1.7x faster here than the
+  cyclic Jacobi rotations it replaced).
 
 ``COMPILED`` tells whether numba compiled it. Without numba the functions are still plain Python with the
 same results, far too slow for a control loop: ``services/controller/fast_law.py`` then falls back to the
@@ -77,56 +78,132 @@ def cholesky_inverse(A, out):
             out[j, i] = s
 
 
+#: Unit roundoff of float64: where an off-diagonal of the tridiagonal counts as zero beside its diagonals.
+_EPS = 2.220446049250313e-16
+
+
+@_jit
+def _tridiagonalize(a, Z, d, e):
+    """Householder reduction of the symmetric ``a`` (overwritten) to tridiagonal form, ``a = Z T Z^T``: ``d``
+    gets T's diagonal and ``e[i]`` its entry (i + 1, i); ``Z`` (identity on entry) the product of reflections."""
+    n = a.shape[0]
+    v = np.empty(n)
+    w = np.empty(n)
+    for k in range(n - 2):
+        # The reflection I - 2 v v^T that maps column k below the diagonal onto its first entry.
+        norm = 0.0
+        for i in range(k + 1, n):
+            norm += a[i, k] * a[i, k]
+        norm = math.sqrt(norm)
+        alpha = -norm if a[k + 1, k] >= 0.0 else norm  # the sign that avoids cancellation in v
+        for i in range(k + 1, n):
+            v[i] = a[i, k]
+        v[k + 1] -= alpha
+        v_norm = 0.0
+        for i in range(k + 1, n):
+            v_norm += v[i] * v[i]
+        if v_norm == 0.0:
+            continue  # the column is zero already
+        v_norm = math.sqrt(v_norm)
+        for i in range(k + 1, n):
+            v[i] /= v_norm
+        # The trailing block as H a H = a - 2 v w^T - 2 w v^T, with w = a v - (v^T a v) v.
+        vav = 0.0
+        for i in range(k + 1, n):
+            acc = 0.0
+            for j in range(k + 1, n):
+                acc += a[i, j] * v[j]
+            w[i] = acc
+            vav += v[i] * acc
+        for i in range(k + 1, n):
+            w[i] -= vav * v[i]
+        for i in range(k + 1, n):
+            for j in range(k + 1, n):
+                a[i, j] -= 2.0 * (v[i] * w[j] + w[i] * v[j])
+        a[k + 1, k] = alpha
+        for i in range(k + 2, n):
+            a[i, k] = 0.0
+        for r in range(n):
+            acc = 0.0
+            for j in range(k + 1, n):
+                acc += Z[r, j] * v[j]
+            for j in range(k + 1, n):
+                Z[r, j] -= 2.0 * acc * v[j]
+    for i in range(n):
+        d[i] = a[i, i]
+        e[i] = a[i + 1, i] if i < n - 1 else 0.0
+
+
+@_jit
+def _tridiagonal_eigen(d, e, Z):
+    """Eigenvalues of the tridiagonal (``d``, ``e``) into ``d`` by implicit QL steps with Wilkinson's shift; the
+    rotations are applied to the columns of ``Z``, which then hold the eigenvectors of ``Z T Z^T``."""
+    n = d.shape[0]
+    for low in range(n):
+        for _iteration in range(60):  # two or three are the rule; the cap only guards against a NaN input
+            # The first negligible off-diagonal at or after `low` ends the block this step works on.
+            m = low
+            while m < n - 1 and abs(e[m]) > _EPS * (abs(d[m]) + abs(d[m + 1])):
+                m += 1
+            if m == low:
+                break  # d[low] is an eigenvalue
+            # The shift: the eigenvalue of the leading 2x2 nearer d[low].
+            g = (d[low + 1] - d[low]) / (2.0 * e[low])
+            r = math.hypot(g, 1.0)
+            g = d[m] - d[low] + e[low] / (g + (r if g >= 0.0 else -r))
+            s = 1.0
+            c = 1.0
+            p = 0.0
+            deflated = False
+            for i in range(m - 1, low - 1, -1):
+                # A Givens rotation in the plane (i, i + 1) chases the bulge up the diagonal.
+                f = s * e[i]
+                b = c * e[i]
+                r = math.hypot(f, g)
+                e[i + 1] = r
+                if r == 0.0:
+                    d[i + 1] -= p  # an off-diagonal vanished: the block splits here
+                    e[m] = 0.0
+                    deflated = True
+                    break
+                s = f / r
+                c = g / r
+                g = d[i + 1] - p
+                r = (d[i] - g) * s + 2.0 * c * b
+                p = s * r
+                d[i + 1] = g + p
+                g = c * r - b
+                for k in range(n):
+                    z1 = Z[k, i + 1]
+                    Z[k, i + 1] = s * Z[k, i] + c * z1
+                    Z[k, i] = c * Z[k, i] - s * z1
+            if not deflated:
+                d[low] -= p
+                e[low] = g
+                e[m] = 0.0
+
+
 @_jit
 def symmetric_sqrt(A, out):
-    """``out = A^1/2`` of a symmetric positive semi-definite ``A``: cyclic Jacobi eigen-decomposition
-    ``A = V diag(w) V^T``, then ``V diag(sqrt(max(w, 0))) V^T``."""
+    """``out = A^1/2`` of a symmetric positive semi-definite ``A``: ``A = Z diag(w) Z^T`` by Householder
+    tridiagonalisation and implicit QL (the method of LAPACK's ``dsteqr``, so of ``numpy.linalg.eigh``'s family),
+    then ``Z diag(sqrt(max(w, 0))) Z^T``."""
     n = A.shape[0]
     a = A.copy()
-    V = np.eye(n)
-    for _sweep in range(100):
-        off = 0.0
-        scale = 0.0
-        for i in range(n):
-            scale += a[i, i] * a[i, i]
-            for j in range(i + 1, n):
-                off += a[i, j] * a[i, j]
-        if off <= 1e-36 * scale or off == 0.0:
-            break
-        for p in range(n - 1):
-            for r in range(p + 1, n):
-                apr = a[p, r]
-                if apr == 0.0:
-                    continue
-                theta = (a[r, r] - a[p, p]) / (2.0 * apr)
-                t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
-                if theta < 0.0:
-                    t = -t
-                c = 1.0 / math.sqrt(t * t + 1.0)
-                s = t * c
-                # a <- G^T a G with the rotation in the (p, r) plane, which zeroes a[p, r].
-                for k in range(n):
-                    akp = a[k, p]
-                    akr = a[k, r]
-                    a[k, p] = c * akp - s * akr
-                    a[k, r] = s * akp + c * akr
-                for k in range(n):
-                    apk = a[p, k]
-                    ark = a[r, k]
-                    a[p, k] = c * apk - s * ark
-                    a[r, k] = s * apk + c * ark
-                for k in range(n):
-                    vkp = V[k, p]
-                    vkr = V[k, r]
-                    V[k, p] = c * vkp - s * vkr
-                    V[k, r] = s * vkp + c * vkr
+    Z = np.eye(n)
+    w = np.empty(n)
+    e = np.empty(n)
+    _tridiagonalize(a, Z, w, e)
+    _tridiagonal_eigen(w, e, Z)
+    for k in range(n):
+        w[k] = math.sqrt(max(w[k], 0.0))
     for i in range(n):
         for j in range(i, n):
-            s = 0.0
+            acc = 0.0
             for k in range(n):
-                s += V[i, k] * math.sqrt(max(a[k, k], 0.0)) * V[j, k]
-            out[i, j] = s
-            out[j, i] = s
+                acc += Z[i, k] * w[k] * Z[j, k]
+            out[i, j] = acc
+            out[j, i] = acc
 
 
 @_jit
@@ -150,12 +227,12 @@ def _matvec(A, x, out):
 
 
 @_jit
-def impedance_torque(J, Minv, nle, g, p, R, q, dq, p_ref, quat_ref, twist, wrench, qn, K, Z, scalars,
+def impedance_torque(J, Minv, coriolis_nm, p, R, q, dq, p_ref, quat_ref, twist, wrench, qn, K, Z, scalars,
                      inertia_damping, dynamic_projector, coriolis, has_twist, out):
     """One evaluation of the impedance law; writes torque, pose, error, damping and wrench into ``out``.
 
     ``J`` (6 x n) is the TCP Jacobian in LOCAL_WORLD_ALIGNED, ``Minv`` Pinocchio's ``M^-1`` (upper triangle
-    filled; read only when the inertia design or the dynamic projector needs it), ``nle`` = C dq + g and ``g``
+    filled; read only when the inertia design or the dynamic projector needs it) and ``coriolis_nm`` = C(q, dq) dq
     (read only with ``coriolis``). ``scalars`` follows the ``SCALAR_*`` layout.
     """
     n = q.shape[0]
@@ -287,7 +364,7 @@ def impedance_torque(J, Minv, nle, g, p, R, q, dq, p_ref, quat_ref, twist, wrenc
             acc += J[i, j] * y6[i]
         tau[j] += tau0[j] - acc
         if coriolis:
-            tau[j] += nle[j] - g[j]
+            tau[j] += coriolis_nm[j]
 
     for j in range(n):
         out[OUT_TAU[0] + j] = tau[j]

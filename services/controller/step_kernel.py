@@ -6,7 +6,7 @@ the brake and ``TorqueGuard.apply``, one call each. Both step the same state, on
 *are* the filters' values and the guard's last torque, so switching path or resetting a filter needs no copy
 (tests/test_fast_step.py holds the two paths equal on every field of every message).
 
-Pinocchio's calls stay outside (``J``, ``M^-1``, ``C dq + g``, ``g``); the kernel only combines them. The
+Pinocchio's calls stay outside (``J``, ``M^-1``, ``C dq``, ``g``); the kernel only combines them. The
 layouts below are the contract between this module and the core.
 """
 
@@ -78,10 +78,11 @@ def _low_pass(value, target, a):
 
 
 @_jit
-def control_step(J, Minv, nle, g, oMf, q, dq, state, targets, params, limits, options, out):
+def control_step(J, Minv, coriolis_nm, g, oMf, q, dq, state, targets, params, limits, options, out):
     """One controller step after its model terms; updates ``state`` in place and returns the flags.
 
-    ``oMf`` is the TCP's placement in the base frame as a 4 x 4 homogeneous matrix.
+    ``oMf`` is the TCP's placement in the base frame as a 4 x 4 homogeneous matrix, ``coriolis_nm`` C(q, dq) dq
+    (read with the Coriolis option) and ``g`` the gravity torque (read with the gravity option).
     ``Minv`` is read for the law when the inertia design or the dynamic projector needs it, and for the joint
     inertia ``1 / (M^-1)_ii`` of the barrier and the brake when they act."""
     n = q.shape[0]
@@ -117,7 +118,7 @@ def control_step(J, Minv, nle, g, oMf, q, dq, state, targets, params, limits, op
     scalars[kernel.SCALAR_CLAMP_T] = params[P_CLAMP_T]
     scalars[kernel.SCALAR_CLAMP_R] = params[P_CLAMP_R]
     scalars[kernel.SCALAR_EPS] = params[P_EPS]
-    kernel.impedance_torque(J, Minv, nle, g, oMf[0:3, 3], oMf[0:3, 0:3], q, dq, ref_p, ref_q, twist, wrench,
+    kernel.impedance_torque(J, Minv, coriolis_nm, oMf[0:3, 3], oMf[0:3, 0:3], q, dq, ref_p, ref_q, twist, wrench,
                             q_nullspace, gains[0:6], gains[6:12], scalars, (options & O_INERTIA) != 0, (options & O_DYNAMIC) != 0,
                             (options & O_CORIOLIS) != 0, (options & O_TWIST) != 0, out)
     gravity = (options & O_GRAVITY) != 0
