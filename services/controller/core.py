@@ -9,6 +9,7 @@ the measured pose.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import msgspec
@@ -21,7 +22,6 @@ from common.bounds import (
     WRENCH_FORCE_MAX_N,
     WRENCH_TORQUE_MAX_NM,
     OutOfBounds,
-    norm,
     saturate,
     saturate_norm,
     saturate_symmetric,
@@ -95,28 +95,35 @@ def validate_config(update: ControllerConfig, warnings: list[str]) -> Controller
     return msgspec.structs.replace(update, **changes)
 
 
+#: Limits of a reference's twist: linear [m/s] then angular [rad/s].
+TWIST_LIMITS = [1.0] * 3 + [2.0] * 3
+TWIST_UNITS = ["m/s"] * 3 + ["rad/s"] * 3
+
+
 def validate_reference(ref: PoseReference, warnings: list[str]) -> PoseReference:
-    """Normalise the quaternion (reject a zero one) and saturate the position into the workspace sphere."""
+    """Normalise the quaternion (reject a zero one) and saturate the position into the workspace sphere.
+
+    On Python floats: a trajectory sends one reference per control step, and seven numbers cost less so than as
+    arrays (the same IEEE operations, so the same results)."""
     _require_finite(ref)
-    quat = _vec(ref.pose_base.quat_wxyz)
-    length = norm(quat)  # overflow-free: any finite number may arrive here
+    quat = ref.pose_base.quat_wxyz
+    length = math.hypot(*quat)  # overflow-free: any finite number may arrive here
     if length < 0.5 or length > 2.0:
         raise Rejected(f"pose_base.quat_wxyz has norm {length:.3g}: not a rotation (expected a unit quaternion)")
-    quat = quat / length
-    position = _vec(ref.pose_base.position_m)
-    centre = _vec(list(WORKSPACE_CENTRE_BASE_M))
-    r = norm(position - centre)
+    quat = [float(v) / length for v in quat]
+    position = [float(v) for v in ref.pose_base.position_m]
+    offset = [p - c for p, c in zip(position, WORKSPACE_CENTRE_BASE_M, strict=True)]
+    r = math.hypot(*offset)
     if r > WORKSPACE_RADIUS_M:
-        position = centre + saturate_norm("", (position - centre).tolist(), WORKSPACE_RADIUS_M, "m", [])
+        inside = saturate_norm("", offset, WORKSPACE_RADIUS_M, "m", [])
+        position = [c + v for c, v in zip(WORKSPACE_CENTRE_BASE_M, inside, strict=True)]
         warnings.append(
             f"pose_base.position_m is {r:.3f} m from the shoulder, saturated to the workspace radius {WORKSPACE_RADIUS_M} m"
         )
     twist = ref.twist_base
     if twist is not None:
-        twist = saturate_symmetric("twist_base", list(twist), [1.0] * 3 + [2.0] * 3, ["m/s"] * 3 + ["rad/s"] * 3, warnings)
-    return msgspec.structs.replace(
-        ref, pose_base=Pose(position.tolist(), quat.tolist()), twist_base=twist
-    )
+        twist = saturate_symmetric("twist_base", list(twist), TWIST_LIMITS, TWIST_UNITS, warnings)
+    return msgspec.structs.replace(ref, pose_base=Pose(position, quat), twist_base=twist)
 
 
 def validate_wrench(cmd: WrenchCommand, warnings: list[str]) -> WrenchCommand:
