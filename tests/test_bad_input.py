@@ -139,3 +139,39 @@ def test_bad_perturbation_is_rejected():
         sim.submit_perturbation(Perturbation(wrench=[0.0] * 6, body="link9"))
     with pytest.raises(PerturbationRejected, match="non-finite"):
         sim.submit_perturbation(Perturbation(wrench=[float("nan")] + [0.0] * 5))
+
+
+def test_a_reference_is_normalised_and_saturated_onto_the_workspace_sphere_exactly():
+    """validate_reference's arithmetic against NumPy's: q / |q| to the last bit (|q| by math.hypot, overflow-free),
+    a far position put on the workspace sphere along its own direction with one warning, one inside unchanged."""
+    import math
+
+    import numpy as np
+
+    from common.bounds import WORKSPACE_CENTRE_BASE_M, WORKSPACE_RADIUS_M
+    from common.messages import Pose, PoseReference
+    from services.controller.core import validate_reference
+
+    rng = np.random.default_rng(8)
+    centre = np.asarray(WORKSPACE_CENTRE_BASE_M)
+    for k in range(200):
+        quat = rng.normal(size=4)
+        quat *= rng.uniform(0.6, 1.9) / np.linalg.norm(quat)
+        offset = rng.normal(size=3)
+        offset *= (0.5 if k % 2 else 3.0) * WORKSPACE_RADIUS_M / np.linalg.norm(offset)
+        twist = rng.uniform(-3.0, 3.0, 6).tolist()
+        warnings: list[str] = []
+        out = validate_reference(PoseReference(pose_base=Pose((centre + offset).tolist(), quat.tolist()),
+                                               twist_base=twist), warnings)
+        assert out.pose_base.quat_wxyz == (quat / math.hypot(*quat)).tolist()
+        position = np.asarray(out.pose_base.position_m)
+        clipped = sum(abs(v) > limit for v, limit in zip(twist, [1.0] * 3 + [2.0] * 3, strict=True))
+        if k % 2:
+            assert out.pose_base.position_m == (centre + offset).tolist()
+            assert len(warnings) == clipped
+        else:
+            assert abs(np.linalg.norm(position - centre) - WORKSPACE_RADIUS_M) <= 1e-15
+            direction = (position - centre) / WORKSPACE_RADIUS_M
+            assert np.max(np.abs(direction - offset / np.linalg.norm(offset))) <= 1e-15
+            assert len(warnings) == clipped + 1 and "saturated to the workspace radius" in warnings[0]
+        assert out.twist_base == np.clip(twist, [-1.0] * 3 + [-2.0] * 3, [1.0] * 3 + [2.0] * 3).tolist()
