@@ -208,35 +208,35 @@ class FtEstimator:
         """The bias taken off the raw wrench [N, N m] (base axes, about the TCP): a view of the state."""
         return self._work[kernel.W_BIAS, :6]
 
-    def _dynamics(self, state: RobotState) -> tuple:
-        """Pinocchio's terms at ``state``: M (upper triangle), C, g (zeros when the observer is off), the TCP's
-        Jacobian (LOCAL_WORLD_ALIGNED: base axes, so ``J^T F`` takes F about the TCP) and R_base_tool."""
+    def _dynamics(self, q: np.ndarray, dq: np.ndarray) -> tuple:
+        """Pinocchio's terms at (``q``, ``dq``): M (upper triangle), C, g (zeros when the observer is off), the
+        TCP's Jacobian (LOCAL_WORLD_ALIGNED: base axes, so ``J^T F`` takes F about the TCP) and its placement
+        ``oMf`` (the rotation R_base_tool is its 3x3 block)."""
         model, data = self.model, self.data
-        q = np.asarray(state.q_rad, dtype=float)
         if self._observer_runs:
-            dq = np.asarray(state.dq_rad_s, dtype=float)
             # The Coriolis pass also leaves the joint placements and Jacobians (what the frame Jacobian needs).
             C = pin.computeCoriolisMatrix(model, data, q, dq)
             # The placement it returns: no lookup in data.oMf (which costs more than the update itself).
-            R = pin.updateFramePlacement(model, data, self.frame_id).rotation.copy()
+            oMf = pin.updateFramePlacement(model, data, self.frame_id)
             J = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
             M = pin.crba(model, data, q)
             g = pin.computeGeneralizedGravity(model, data, q)
-            return M, C, g, J, R
+            return M, C, g, J, oMf
         pin.computeJointJacobians(model, data, q)
-        R = pin.updateFramePlacement(model, data, self.frame_id).rotation.copy()
+        oMf = pin.updateFramePlacement(model, data, self.frame_id)
         J = pin.getFrameJacobian(model, data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
-        return (*self._no_dynamics, J, R)
+        return (*self._no_dynamics, J, oMf)
 
     def _estimate_reference(self, state: RobotState, dt: float, events: list[Event]) -> _Estimate:
         """The readable formulation: observer, mapping and output filters one after the other, in NumPy."""
         p = self.params
-        M, C, g, J, R_base_tool = self._dynamics(state)
+        dq = np.asarray(state.dq_rad_s, dtype=float)
+        M, C, g, J, oMf = self._dynamics(np.asarray(state.q_rad, dtype=float), dq)
+        R_base_tool = oMf.rotation
         tau_observer = None
         if self._observer_runs:
             M = M.copy()
             M[self._lower] = M.T[self._lower]  # Pinocchio fills the upper triangle: mirror it
-            dq = np.asarray(state.dq_rad_s, dtype=float)
             beta = g - C.T @ dq
             tau_observer = self.observer.update(M @ dq, beta, np.asarray(state.tau_measured_nm, dtype=float),
                                                 dt, p.observer_gain_1_s).copy()
@@ -261,8 +261,11 @@ class FtEstimator:
 
     def _estimate_fast(self, state: RobotState, dt: float, events: list[Event]) -> _Estimate:
         """The same step as ``_estimate_reference`` by one compiled kernel (tests hold the two together)."""
-        M, C, g, J, R_base_tool = self._dynamics(state)
-        x = np.array((dt, *state.dq_rad_s, *state.tau_measured_nm, *state.tau_external_nm), dtype=float)
+        # One array for the kernel's inputs, with q after them: q and dq for Pinocchio are views into it.
+        x = np.array((dt, *state.dq_rad_s, *state.tau_measured_nm, *state.tau_external_nm, *state.q_rad), dtype=float)
+        n = self.model.nv
+        M, C, g, J, oMf = self._dynamics(x[1 + 3 * n:], x[1:1 + n])
+        R_base_tool = oMf.homogeneous  # the kernel reads its 3x3 block: no copy of the rotation on its own
         out, work, params = self._out, self._work, self._kernel_params
         zeroing = self._zero is not None
         kernel.estimate(M, C, g, J, R_base_tool, x, params, work, out, not zeroing)
@@ -270,7 +273,6 @@ class FtEstimator:
             self._zero_step(out[:6].copy(), state, events)
             kernel.condition_output(R_base_tool, x, params, work, out)
         v = out.tolist()
-        n = self.model.nv
         o = kernel.O_TAU_EXT
         tail = v[o + 2 * n:]
         return _Estimate(v[0:6], v[6:12], v[12:18], v[o:o + n], v[o + n:o + 2 * n] if self._observer_runs else None,

@@ -113,7 +113,8 @@ WORK_ROWS = 6
 #: torque from the robot (1) or the observer (0), observer runs (1/0), filter time constants force, torque [s].
 P_GAIN, P_SIGMA_START, P_DAMPING_MAX, P_DB_FORCE, P_DB_TORQUE, P_USE_ROBOT, P_OBSERVER, P_T_FORCE, P_T_TORQUE = range(9)
 PARAMS_SIZE = 9
-#: ``x``: dt [s], then dq, tau_measured and tau_external (robot) with nv entries each.
+#: ``x``: dt [s], then dq, tau_measured and tau_external (robot) with nv entries each (anything after is not read).
+#: ``R`` (R_base_tool) is read as its top-left 3x3 block, so a 4x4 placement serves as it is.
 #: ``out`` (nv = 7): raw wrench, wrench (filtered, base axes), wrench (tool axes), tau_ext, tau_observer,
 #: sigma_min, sigma_max, lambda, residual norm, non-finite flag.
 O_RAW, O_BASE, O_TOOL, O_TAU_EXT = 0, 6, 12, 18
