@@ -193,12 +193,16 @@ def test_compiled_torque_guard_equals_the_reference():
     assert {(True, True, False), (True, False, False), (True, False, True)} <= seen  # every branch was taken
 
 
-def _closed_loop_torques(steps: int) -> np.ndarray:
+def _closed_loop_torques(steps: int) -> tuple[np.ndarray, list[int]]:
+    """The commanded torques of a closed loop with the simulated arm, and how many argument types each compiled
+    kernel gained during the loop (after the controller's construction, which compiles or loads them)."""
     from common.messages import Pose, PoseReference
     from services.controller.core import ImpedanceController
     from services.gateway.sim_core import SimRobot
 
+    kernels = (kernel.impedance_torque, kernel.slerp_into, kernel.torque_guard)
     sim, ctrl = SimRobot(), ImpedanceController(MODEL)
+    before = [len(getattr(function, "signatures", ())) for function in kernels]
     start = sim.state().pose_tool_base
     taus = []
     for k in range(steps):
@@ -208,17 +212,17 @@ def _closed_loop_torques(steps: int) -> np.ndarray:
         result = ctrl.step(sim.state())
         taus.append(result.command.tau_nm)
         sim.step(np.asarray(result.command.tau_nm))
-    return np.array(taus)
+    gained = [len(getattr(function, "signatures", ())) - n for function, n in zip(kernels, before, strict=True)]
+    return np.array(taus), gained
 
 
 def test_without_numba_the_controller_runs_the_reference_with_the_same_torques(monkeypatch, caplog):
-    compiled = _closed_loop_torques(300)
+    compiled, gained = _closed_loop_torques(300)
     # The controller's calls match the types compiled at construction: no compile can stall a control step.
-    for function in (kernel.impedance_torque, kernel.slerp_into, kernel.torque_guard):
-        assert len(function.signatures) == 1, (function, function.signatures)
+    assert gained == [0, 0, 0]
     monkeypatch.setattr(kernel, "COMPILED", False)  # as when numba cannot be imported
     with caplog.at_level("WARNING"):
-        reference = _closed_loop_torques(300)
+        reference, _ = _closed_loop_torques(300)
     assert "reference impedance law" in caplog.text
     assert np.max(np.abs(compiled)) > 1.0  # the arm was driven
     assert np.max(np.abs(compiled - reference)) <= 1e-12 * np.max(np.abs(reference))
@@ -249,3 +253,30 @@ def test_model_terms_leave_out_no_term_they_skip():
             assert np.max(np.abs(coriolis_nm - c_ref)) <= 1e-12 * (1.0 + np.max(np.abs(g_ref)))
         _, _, c0, g0, _ = FAST.model_terms(q, dq, True, False, False)
         assert not c0.any() and not g0.any()
+
+
+def test_kernels_cache_per_version_of_all_their_sources(tmp_path):
+    """A kernel compiles the kernels it calls from other files into itself, and numba checks a cache only against
+    the kernel's own file: so the cache directory follows a digest of every kernel source."""
+    import re
+    import shutil
+
+    import numba
+
+    from common import jit
+    from services.controller import step_kernel
+
+    root = jit.REPO_ROOT
+    users = sorted(str(path.relative_to(root)) for path in root.glob("[!.]*/**/*.py")
+                   if "tests" not in path.parts and re.search(r"^from common\.jit import", path.read_text(), re.M))
+    assert users and set(users) <= set(jit.KERNEL_SOURCES), set(users) - set(jit.KERNEL_SOURCES)
+    for name in jit.KERNEL_SOURCES:
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(root / name, tmp_path / name)
+    assert jit.source_digest(tmp_path) == jit.source_digest()
+    with open(tmp_path / "services/controller/kernel.py", "a") as f:
+        f.write("# an edit in a kernel another kernel calls\n")
+    assert jit.source_digest(tmp_path) != jit.source_digest()
+    assert numba.config.CACHE_DIR == str(jit.cache_dir()) and numba.config.CACHE_DIR.endswith(jit.source_digest())
+    assert step_kernel.control_step._cache._cache_path.startswith(numba.config.CACHE_DIR)
+    assert str(jit.cache_dir("/opt/x")) == f"/opt/x/{jit.source_digest()}"
