@@ -229,24 +229,28 @@ def test_the_fast_message_path_writes_the_same_bytes_as_mcaps_own(session, compr
             writer.add_message(cid, log_time, data, publish_time, sequence)
         writer.finish()
         files.append(out.getvalue())
-    assert files[0] == files[1]
+    # A plain bool: pytest's diff of two whole files would take minutes; the first differing byte says enough.
+    same = files[0] == files[1]
+    first = next((i for i, (a, b) in enumerate(zip(*files, strict=False)) if a != b), min(map(len, files)))
+    assert same, f"the fast path's file ({len(files[1])} B) differs from mcap's ({len(files[0])} B) from byte {first}"
     fast_summary = make_reader(io.BytesIO(files[1])).get_summary()
     assert len(messages) > 3000 and len(fast_summary.chunk_indexes) > 20
     assert {c.compression for c in fast_summary.chunk_indexes} == {"zstd" if compression == CompressionType.ZSTD else ""}
     assert sum(fast_summary.statistics.channel_message_counts.values()) == len(messages)
-    with pytest.raises(AssertionError):  # the comparison can fail: one sequence number changed shows
-        out = io.BytesIO()
-        writer = Writer(out, chunk_size=16 * 1024, compression=compression)
-        fast_messages(writer)
-        writer.start(profile="", library="test")
-        for schema in summary.schemas.values():
-            writer.register_schema(schema.name, schema.encoding, schema.data)
-        for channel in summary.channels.values():
-            writer.register_channel(channel.topic, channel.message_encoding, channel.schema_id, channel.metadata)
-        for i, (cid, log_time, data, publish_time, sequence) in enumerate(messages):
-            writer.add_message(cid, log_time, data, publish_time, sequence + (i == 777))
-        writer.finish()
-        assert out.getvalue() == files[0]
+    # The comparison can fail: one sequence number changed shows. (Compared with != so that pytest never builds a
+    # diff of two whole files, which takes minutes.)
+    out = io.BytesIO()
+    writer = Writer(out, chunk_size=16 * 1024, compression=compression)
+    fast_messages(writer)
+    writer.start(profile="", library="test")
+    for schema in summary.schemas.values():
+        writer.register_schema(schema.name, schema.encoding, schema.data)
+    for channel in summary.channels.values():
+        writer.register_channel(channel.topic, channel.message_encoding, channel.schema_id, channel.metadata)
+    for i, (cid, log_time, data, publish_time, sequence) in enumerate(messages):
+        writer.add_message(cid, log_time, data, publish_time, sequence + (i == 777))
+    writer.finish()
+    assert out.getvalue() != files[0]
     assert fast_messages(writer) is not None  # a writer with chunked records already keeps its builder
     assert RecordingFile(tmp_path / "fast-check.mcap", {}, chunk_size=1024, compression="zstd").slow_path is None
 

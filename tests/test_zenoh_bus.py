@@ -122,3 +122,46 @@ def test_a_subscription_for_a_while_gets_samples_until_it_ends_and_none_after(tm
             if bus is not None:
                 bus.close()
         stack.stop()
+
+
+def test_a_ring_subscription_drops_the_oldest_for_a_slow_observer_and_ends_with_its_thread(tmp_path):
+    import pytest
+
+    stack = Stack(tmp_path)
+    producer = consumer = None
+    try:
+        producer, consumer = _sessions(stack)
+        with pytest.raises(ValueError, match="ring must hold at least one sample"):
+            consumer.subscription(KEY, lambda k, p: None, ring=0)
+        seen: list[int] = []
+        release = threading.Event()
+
+        def slow(key: str, payload: bytes) -> None:
+            release.wait(10.0)  # the observer is stuck on its first sample while 200 more arrive
+            seen.append(int(payload))
+
+        put = producer.publisher(KEY, control=True)
+        end = consumer.subscription(KEY, slow, ring=8)
+        time.sleep(0.5)  # the subscription reaches the router
+        put(b"0")
+        time.sleep(0.3)
+        for i in range(1, 201):
+            put(str(i).encode())
+        time.sleep(0.5)
+        release.set()
+        assert _wait(lambda: seen and seen[-1] == 200, 5.0), seen
+        # The first, then only the newest that fit in the ring: the rest were dropped, in order.
+        assert seen[0] == 0 and 2 <= len(seen) <= 1 + 8 and seen == sorted(seen), seen
+        threads = {t.name for t in threading.enumerate()}
+        assert "zenoh-ring" in threads
+        end()
+        assert "zenoh-ring" not in {t.name for t in threading.enumerate()}  # end joined its thread
+        for i in range(201, 211):
+            put(str(i).encode())
+        time.sleep(0.5)
+        assert seen[-1] == 200  # nothing after the end
+    finally:
+        for bus in (producer, consumer):
+            if bus is not None:
+                bus.close()
+        stack.stop()

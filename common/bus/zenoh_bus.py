@@ -228,16 +228,40 @@ class ZenohBus(Bus):
         self._declared.append(subscriber)
         return subscriber
 
-    def subscription(self, key_expr: str, callback: Callback) -> Callable[[], None]:
+    def subscription(self, key_expr: str, callback: Callback, *, ring: int | None = None) -> Callable[[], None]:
         """``subscribe`` for a while: the returned function undeclares it (after which no callback runs for it).
-        For observers that look now and then: between looks, nothing is sent to this session at all."""
+        For observers that look now and then: between looks, nothing is sent to this session at all.
+
+        ``ring``: the samples wait in a ring buffer of that many that zenoh fills without Python, and one thread
+        of this subscription's own calls ``callback``, so a slow observer neither queues without bound nor holds
+        the bus's dispatch back; when it falls behind, the oldest samples are dropped."""
         ended = threading.Event()
+        pump = None
+        if ring is None:
+            def guarded(key: str, payload: bytes) -> None:
+                if not ended.is_set():  # samples already queued when it ended are dropped
+                    callback(key, payload)
 
-        def guarded(key: str, payload: bytes) -> None:
-            if not ended.is_set():  # samples already queued when it ended are dropped
-                callback(key, payload)
+            subscriber = self._subscribe(key_expr, guarded)
+        else:
+            if ring < 1:
+                raise ValueError(f"ring must hold at least one sample, not {ring}")
+            subscriber = self.session.declare_subscriber(key_expr, zenoh.handlers.RingChannel(ring))
+            with self._lock:
+                self._declared.append(subscriber)
 
-        subscriber = self._subscribe(key_expr, guarded)
+            def drain(handler) -> None:
+                while True:
+                    try:
+                        sample = handler.recv()
+                    except Exception:  # noqa: BLE001 - undeclared: the ring is closed, the thread ends
+                        return
+                    if ended.is_set():
+                        return
+                    callback(str(sample.key_expr), sample.payload.to_bytes())
+
+            pump = threading.Thread(target=drain, args=(subscriber.handler,), name="zenoh-ring", daemon=True)
+            pump.start()
 
         def end() -> None:
             if ended.is_set():
@@ -250,6 +274,8 @@ class ZenohBus(Bus):
                 subscriber.undeclare()
             except Exception:  # noqa: BLE001 - the session may be closing already
                 pass
+            if pump is not None and pump is not threading.current_thread():
+                pump.join(2.0)  # its recv raises once undeclared; a callback under way finishes first
 
         return end
 

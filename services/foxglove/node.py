@@ -2,10 +2,11 @@
 
 Subscribes to every key of the robot (``<ns>/<robot>/**``) and logs each payload as it came (JSON already)
 on the channel named after its key, stamped with its arrival time. On zenoh the samples wait in a ring
-buffer that zenoh fills without Python (``RING_CAPACITY``; when the view falls behind, the oldest are
-dropped): a viewer never holds a publisher of the control loop back. The zenoh subscription exists only
-while some viewer subscribes to some channel: with nobody watching, the robot's traffic (every key at the
-control rate) is not sent to this process at all, which on a small machine leaves that CPU to the stack.
+buffer that zenoh fills without Python (the bus's ``subscription(..., ring=RING_CAPACITY)``; when the view
+falls behind, the oldest are dropped): a viewer never holds a publisher of the control loop back. The zenoh
+subscription exists only while some viewer subscribes to some channel: with nobody watching, the robot's
+traffic (every key at the control rate) is not sent to this process at all, which on a small machine leaves
+that CPU to the stack.
 Robot states, controller statuses and wrench estimates also feed the ``ArmView`` core; a worker thread turns
 the newest state into the frame transforms, the wrench arrows and (when due, or when a viewer subscribes) the
 geometry, at ``rate_hz`` and only while a viewer subscribes to them. Inputs sent by a confirming get
@@ -24,6 +25,7 @@ import json
 import logging
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import foxglove
@@ -141,12 +143,11 @@ class FoxgloveNode:
         except Exception as exc:  # the SDK raises a RuntimeError with the OS's reason
             raise FoxgloveError(f"cannot serve Foxglove on {host}:{port}: {exc} (choose another --port)") from None
         self.port = self.server.port
-        self._ring = None
-        self._pump_threads: list[threading.Thread] = []
+        self._end_feed: Callable[[], None] | None = None  # ends the zenoh subscription while nobody watches
         self._watched: set[tuple[int, int]] = set()  # (client id, channel id) of every viewer's subscription
         self._feed_lock = threading.Lock()
-        self._session = getattr(bus, "session", None)
-        if self._session is None:
+        self._subscription = getattr(bus, "subscription", None)
+        if self._subscription is None:
             bus.subscribe(self.keys.all, self.on_sample)  # a bus without undeclare (in-process): always fed
         # Confirmed inputs travel as gets: tap them (never answering) so the view shows them too.
         self._untaps = [tap_queries(bus, f"{self.prefix}/{key}", self.on_sample) for key in TAPPED_INPUTS]
@@ -174,38 +175,20 @@ class FoxgloveNode:
         """A viewer (un)subscribed a channel: the zenoh feed runs while anyone watches anything."""
         with self._feed_lock:
             (self._watched.add if subscribed else self._watched.discard)((client_id, channel_id))
-            wanted = bool(self._watched) and not self._stop.is_set() and self._session is not None
-            if wanted and self._ring is None:
-                import zenoh
-
-                self._ring = self._session.declare_subscriber(self.keys.all, zenoh.handlers.RingChannel(RING_CAPACITY))
-                thread = threading.Thread(target=self._pump, args=(self._ring,), name="foxglove-pump", daemon=True)
-                self._pump_threads = [t for t in self._pump_threads if t.is_alive()] + [thread]
-                thread.start()
-            elif not wanted and self._ring is not None:
+            wanted = bool(self._watched) and not self._stop.is_set() and self._subscription is not None
+            if wanted and self._end_feed is None:
+                self._end_feed = self._subscription(self.keys.all, self.on_sample, ring=RING_CAPACITY)
+            elif not wanted and self._end_feed is not None:
                 self._close_feed()
 
     @property
     def fed(self) -> bool:
         """Whether the robot's keys reach this process now (always on a bus other than zenoh)."""
-        return self._session is None or self._ring is not None
+        return self._subscription is None or self._end_feed is not None
 
     def _close_feed(self) -> None:
-        ring, self._ring = self._ring, None
-        try:
-            ring.undeclare()  # its pump's recv raises: the thread ends
-        except Exception:  # the session may be closing already
-            pass
-
-    def _pump(self, ring) -> None:
-        """Take samples out of zenoh's ring as they come (until it is undeclared)."""
-        handler = ring.handler
-        while True:
-            try:
-                sample = handler.recv()
-            except Exception:  # the subscriber was undeclared: the ring is closed
-                return
-            self.on_sample(str(sample.key_expr), sample.payload.to_bytes())
+        end, self._end_feed = self._end_feed, None
+        end()
 
     # -- the worker: derived channels, parameter updates --------------------------------------------------
 
@@ -328,9 +311,8 @@ class FoxgloveNode:
             except Exception:  # the session may be closing already
                 pass
         with self._feed_lock:
-            if self._ring is not None:
+            if self._end_feed is not None:
                 self._close_feed()
-        for thread in (*self._pump_threads, self._thread):
-            if thread is not None:
-                thread.join(5.0)
+        if self._thread is not None:
+            self._thread.join(5.0)
         self.server.stop()
