@@ -147,7 +147,7 @@ def test_a_ring_subscription_drops_the_oldest_for_a_slow_observer_and_ends_with_
         time.sleep(0.3)
         for i in range(1, 201):
             put(str(i).encode())
-        time.sleep(0.5)
+        time.sleep(1.0)  # all 200 reach the ring while the observer is stuck
         release.set()
         assert _wait(lambda: seen and seen[-1] == 200, 5.0), seen
         # The first, then only the newest that fit in the ring: the rest were dropped, in order.
