@@ -18,7 +18,7 @@ of bounds are saturated by the service with a warning (returned), invalid ones a
 """
 
 from impedance_stack.client import DEFAULT_ENDPOINT, GoalReply, Robot, SubmitResult, Subscription, connect
-from impedance_stack.errors import GoalFailed, NoAnswer, Rejected, StackError, Unreachable
+from impedance_stack.errors import GoalFailed, NoAnswer, NotSettled, Rejected, StackError, Unreachable
 
-__all__ = ["DEFAULT_ENDPOINT", "GoalFailed", "GoalReply", "NoAnswer", "Rejected", "Robot", "StackError", "SubmitResult",
-           "Subscription", "Unreachable", "connect"]
+__all__ = ["DEFAULT_ENDPOINT", "GoalFailed", "GoalReply", "NoAnswer", "NotSettled", "Rejected", "Robot", "StackError",
+           "SubmitResult", "Subscription", "Unreachable", "connect"]

@@ -44,7 +44,7 @@ from common.messages import (
     TrajectoryStatus,
     WrenchCommand,
 )
-from impedance_stack.errors import GoalFailed, NoAnswer, Rejected, StackError, Unreachable
+from impedance_stack.errors import GoalFailed, NoAnswer, NotSettled, Rejected, StackError, Unreachable
 
 START_HINT = "start the stack with `impctl up` (or check --endpoint/IMP_ENDPOINT, --ns and --robot)"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -217,6 +217,18 @@ def confirming_get(bus: Bus, key: str, message: Message, timeout_s: float) -> Su
     except ValueError:
         return SubmitResult(key, False, reason=f"unexpected reply: {replies[0][1][:200]!r}")
     return SubmitResult(key, bool(body.get("accepted", False)), [str(w) for w in body.get("warnings", [])])
+
+
+def _stiffness_of(update: ControllerConfig) -> dict[str, Any]:
+    """The stiffness fields ``update`` sets, as the controller holds them after saturating to its bounds."""
+    from common.bounds import CONTROLLER_BOUNDS, saturate
+
+    held = {}
+    for name in ("stiffness_translational_n_m", "stiffness_rotational_nm_rad", "stiffness_nullspace_nm_rad"):
+        value = getattr(update, name)
+        if value is not None:
+            held[name] = saturate(name, value, CONTROLLER_BOUNDS[name], [])
+    return held
 
 
 def effective_config(bus: Bus, key: str, timeout_s: float) -> ControllerConfig | None:
@@ -395,16 +407,65 @@ class Robot:
             raise Rejected(f"rejected by the {who}: {reason}", key=key, reason=reason)
         return result.warnings
 
-    def configure(self, update: ControllerConfig | None = None, **fields: Any) -> list[str]:
+    def configure(self, update: ControllerConfig | None = None, *, wait: bool = False, tolerance: float = 0.01,
+                  **fields: Any) -> list[str]:
         """A partial config update (a ``ControllerConfig`` or its fields by name; unset fields stay as they are).
-        Returns the controller's warnings (values saturated to their bounds); raises ``Rejected``."""
+        Returns the controller's warnings (values saturated to their bounds); raises ``Rejected``.
+
+        ``wait``: return only once the update is in force and the filtered stiffness has reached it
+        (``wait_gains``; ``stiffness_filter_s`` sets how long that takes)."""
         from services.impctl.build import config_update
 
         if update is None:
             update = config_update(**fields)
         elif fields:
             raise ValueError("give a ControllerConfig or fields, not both")
-        return self._confirmed(self.keys.controller_config, update)
+        warnings = self._confirmed(self.keys.controller_config, update)
+        if wait:
+            self.wait_gains(tolerance, update=update)
+        return warnings
+
+    def wait_gains(self, tolerance: float = 0.01, timeout_s: float | None = None, *,
+                   update: ControllerConfig | None = None) -> ControllerStatus:
+        """Wait until the controller's filtered stiffness has reached its config in force: each of the six Cartesian
+        stiffnesses and the nullspace one within ``tolerance`` of its target (relative; 1e-9 absolute for a zero).
+        With ``update`` (accepted, which the controller applies at its next step), first until the config in force
+        holds its stiffness, saturated as the controller saturates it. Returns the status that showed it;
+        ``NotSettled`` naming the gain farthest from its target when ``timeout_s`` (the client's) passes."""
+        timeout_s = self.timeout_s if timeout_s is None else timeout_s
+        deadline = time.monotonic() + timeout_s
+        expected = _stiffness_of(update) if update is not None else {}
+        while True:
+            config = self.config()
+            held = {name: getattr(config, name) for name in expected}
+            if held == expected:
+                break
+            if time.monotonic() > deadline:
+                raise NotSettled(f"the controller's config in force did not take the update within {timeout_s:g} s "
+                                 f"(it holds {held}, the update {expected})")
+            time.sleep(0.01)
+        names = [f"{axis} stiffness" for axis in ("x", "y", "z", "rx", "ry", "rz")] + ["nullspace stiffness"]
+        target = [*config.stiffness_translational_n_m, *config.stiffness_rotational_nm_rad,
+                  config.stiffness_nullspace_nm_rad]
+        status = None
+        while True:
+            remaining = deadline - time.monotonic()
+            try:
+                status = self.controller_status(timeout_s=max(remaining, 0.0))
+            except NoAnswer:
+                status = None
+            if status is not None:
+                got = [*status.stiffness_effective, status.stiffness_nullspace_effective]
+                gaps = [abs(g - t) / abs(t) if t else abs(g) / 1e-9 for g, t in zip(got, target, strict=True)]
+                worst = max(range(len(gaps)), key=gaps.__getitem__)
+                if gaps[worst] <= tolerance:
+                    return status
+            if remaining <= 0.0:
+                where = ("no controller status arrived" if status is None else
+                         f"{names[worst]} {got[worst]:.6g} of {target[worst]:.6g}")
+                raise NotSettled(f"the controller's stiffness did not settle to within {tolerance:g} of its config in "
+                                 f"{timeout_s:g} s: {where}", status)
+            time.sleep(0.005)
 
     def set_stiffness(self, translational: float | Sequence[float] | None = None,
                       rotational: float | Sequence[float] | None = None, nullspace: float | None = None) -> list[str]:

@@ -30,6 +30,15 @@ class Rejected(StackError):
         self.reason = reason
 
 
+class NotSettled(StackError):
+    """The controller's filtered gains did not reach the config in force in time (``status``: the last status seen,
+    or None)."""
+
+    def __init__(self, message: str, status=None) -> None:
+        super().__init__(message)
+        self.status = status
+
+
 class GoalFailed(StackError):
     """A goal or overlay ended in a state other than ``done`` (``status`` holds its last status)."""
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import impedance_stack as imp
-from common.messages import ControllerStatus, FtWrench, RobotState
+from common.messages import ControllerConfig, ControllerStatus, FtWrench, RobotState
 from services.playback.source import open_recording
 from tests.procs import Stack, free_port
 
@@ -64,7 +64,22 @@ def test_a_script_drives_the_stack_through_the_client(tmp_path):
                 robot.set_stiffness(translational=-5)
             assert "minimum" in rejected.value.reason
             assert robot.config().stiffness_translational_n_m == [5000.0, 800.0, 800.0]  # nothing changed
-            assert robot.configure(stiffness_translational_n_m=[500.0] * 3) == []
+            # configure(wait=True) is back only once the update is in force and the filtered stiffness reached it.
+            assert robot.configure(stiffness_rotational_nm_rad=[80.0] * 3, stiffness_nullspace_nm_rad=12.0,
+                                   wait=True) == []
+            status = robot.controller_status()
+            assert all(abs(k - 80.0) <= 0.8 for k in status.stiffness_effective[3:]), status.stiffness_effective
+            assert abs(status.stiffness_nullspace_effective - 12.0) <= 0.12
+            warnings = robot.configure(stiffness_translational_n_m=[9000.0, 700.0, 700.0], wait=True)
+            assert any("saturated to 5000 N/m" in w for w in warnings), warnings  # and it waited for 5000, not 9000
+            assert abs(robot.controller_status().stiffness_effective[0] - 5000.0) <= 50.0
+            update = ControllerConfig(stiffness_translational_n_m=[300.0] * 3)
+            robot.configure(update)
+            with pytest.raises(imp.NotSettled, match="did not settle|did not take") as unsettled:
+                robot.wait_gains(1e-6, timeout_s=0.05, update=update)  # 50 ms: far from 1e-6 of the step
+            assert "stiffness" in str(unsettled.value)
+            assert robot.configure(stiffness_translational_n_m=[500.0] * 3, wait=True) == []
+            assert abs(robot.controller_status().stiffness_effective[1] - 500.0) <= 5.0
 
             # A goal along a trajectory, waited for: done, and the TCP is where it was sent.
             start = robot.state().pose_tool_base.position_m
