@@ -468,11 +468,13 @@ class Robot:
             time.sleep(0.005)
 
     def set_stiffness(self, translational: float | Sequence[float] | None = None,
-                      rotational: float | Sequence[float] | None = None, nullspace: float | None = None) -> list[str]:
-        """Cartesian stiffness [N/m], [N m/rad] (one value: all three axes) and nullspace stiffness [N m/rad]."""
+                      rotational: float | Sequence[float] | None = None, nullspace: float | None = None, *,
+                      wait: bool = False) -> list[str]:
+        """Cartesian stiffness [N/m], [N m/rad] (one value: all three axes) and nullspace stiffness [N m/rad];
+        ``wait`` as ``configure``'s."""
         from services.impctl.build import stiffness_update
 
-        return self.configure(stiffness_update(_axes(translational), _axes(rotational), nullspace))
+        return self.configure(stiffness_update(_axes(translational), _axes(rotational), nullspace), wait=wait)
 
     def set_damping(self, translational: float | Sequence[float] | None = None,
                     rotational: float | Sequence[float] | None = None, nullspace: float | None = None,

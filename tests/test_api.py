@@ -78,7 +78,7 @@ def test_a_script_drives_the_stack_through_the_client(tmp_path):
             with pytest.raises(imp.NotSettled, match="did not settle|did not take") as unsettled:
                 robot.wait_gains(1e-6, timeout_s=0.05, update=update)  # 50 ms: far from 1e-6 of the step
             assert "stiffness" in str(unsettled.value)
-            assert robot.configure(stiffness_translational_n_m=[500.0] * 3, wait=True) == []
+            assert robot.set_stiffness(translational=500, wait=True) == []
             assert abs(robot.controller_status().stiffness_effective[1] - 500.0) <= 5.0
 
             # A goal along a trajectory, waited for: done, and the TCP is where it was sent.
