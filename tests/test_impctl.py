@@ -349,6 +349,12 @@ def test_sim_end_to_end(tmp_path):
         assert second["config"]["stiffness_translational_n_m"] == [800.0] * 3
         assert second["state"]["seq"] > status["state"]["seq"]
 
+        # --wait: back once the filtered stiffness is within 1 % of the update.
+        waited = impctl("stiffness", "--translational", "650", "--wait", "--timeout", "10", env=env)
+        assert waited.returncode == 0, waited.stderr
+        settled = waited.stdout.splitlines()[-1].split()
+        assert settled[0] == "settled:" and all(abs(float(k) - 650.0) <= 6.5 for k in settled[2:5]), waited.stdout
+
         rejected = impctl("stiffness", "--translational", "-5", env=env)
         assert rejected.returncode == 1
         assert "minimum" in rejected.stderr and rejected.stderr.count("\n") == 1 and "Traceback" not in rejected.stderr

@@ -103,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--translational", "-t", nargs="+", type=_finite, metavar="K", help="[N/m]: X, or X Y Z")
     p.add_argument("--rotational", "-r", nargs="+", type=_finite, metavar="K", help="[N m/rad]: X, or X Y Z")
     p.add_argument("--nullspace", "-n", type=_finite, metavar="K", help="[N m/rad]")
+    p.add_argument("--wait", action="store_true",
+                   help="return once the update is in force and every filtered stiffness is within 1 %% of it "
+                        "(stiffness_filter_s sets how long that takes; an error after --timeout)")
 
     p = command("damping", cmd_damping, "set damping factors and the damping design",
                 "Set damping factors (1 = critical damping with the inertia design; one value means all three axes).")
@@ -215,7 +218,16 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_stiffness(args: argparse.Namespace) -> int:
-    return _submit_config(args, build.stiffness_update(args.translational, args.rotational, args.nullspace))
+    update = build.stiffness_update(args.translational, args.rotational, args.nullspace)
+    if not args.wait:
+        return _submit_config(args, update)
+    with _client(args) as client:
+        code = _submit_config(args, update, client)
+        status = client.wait_gains(update=update)
+    if not args.json:
+        print("settled: stiffness " + " ".join(f"{k:.6g}" for k in status.stiffness_effective)
+              + f", nullspace {status.stiffness_nullspace_effective:.6g}")
+    return code
 
 
 def cmd_damping(args: argparse.Namespace) -> int:
