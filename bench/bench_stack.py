@@ -386,17 +386,21 @@ def bench_services(steps: int) -> dict:
     traj_ns, ft_ns, mj_ns = [], [], []
     reference_data = mujoco.MjData(sim.model)
     start = sim.state().pose_tool_base
+    states, inputs = [], {}  # kept for the replay below
     with quiet_gc():
         for k in range(steps):
             state = sim.state()
+            states.append(state)
             if k == 10:
-                traj.set_reference(ctrl.current("reference"))
-                goal = TrajectoryGoal(pose=Pose([start.position_m[0], start.position_m[1] + 0.1, start.position_m[2]],
-                                                list(start.quat_wxyz)), seq=state.seq)
-                traj.submit(goal)
+                inputs[k] = (ctrl.current("reference"),
+                             TrajectoryGoal(pose=Pose([start.position_m[0], start.position_m[1] + 0.1,
+                                                       start.position_m[2]], list(start.quat_wxyz)), seq=state.seq))
+                traj.set_reference(inputs[k][0])
+                traj.submit(inputs[k][1])
             elif k == steps // 2:
-                traj.submit(TrajectoryOverlay(kind="spiral", radius_m=0.02, speed_m_s=0.05, ring_spacing_m=0.005,
-                                              seq=state.seq))
+                inputs[k] = (None, TrajectoryOverlay(kind="spiral", radius_m=0.02, speed_m_s=0.05,
+                                                     ring_spacing_m=0.005, seq=state.seq))
+                traj.submit(inputs[k][1])
             t0 = clock()
             out = traj.step(state)
             t1 = clock()
@@ -414,19 +418,49 @@ def bench_services(steps: int) -> dict:
             t3 = clock()
             mujoco.mj_step(sim.model, reference_data)
             mj_ns.append(clock() - t3)
+    # The same steps replayed by a fresh generator and estimator on the recorded states (both are deterministic),
+    # each timed beside one mj_step of the recorded state: alone, as in a service process of its own.
+    traj_alone, ft_alone = TrajectoryGenerator(pin_model, TrajectoryParams()), FtEstimator(pin_model, FtParams())
+    traj_replay_ns, ft_replay_ns, mj_replay_ns = [], [], []
+    with quiet_gc():
+        for k, state in enumerate(states):
+            if k in inputs:
+                reference, message = inputs[k]
+                if reference is not None:
+                    traj_alone.set_reference(reference)
+                traj_alone.submit(message)
+            reference_data.qpos[sim.qadr] = state.q_rad
+            reference_data.qvel[sim.vadr] = state.dq_rad_s
+            t0 = clock()
+            mujoco.mj_step(sim.model, reference_data)
+            t1 = clock()
+            out = traj_alone.step(state)
+            t2 = clock()
+            ft_alone.step(state)
+            t3 = clock()
+            mj_replay_ns.append(t1 - t0)
+            if out.reference is not None and k > 20:
+                traj_replay_ns.append(t2 - t1)
+            if k > 20:
+                ft_replay_ns.append(t3 - t2)
+    assert len(traj_replay_ns) == len(traj_ns), "the replayed generator moved on other steps than in the loop"
     return {"steps": steps, "trajectory_step_moving": stats_us(traj_ns), "ft_step": stats_us(ft_ns),
-            "mj_step": stats_us(mj_ns)}
+            "mj_step": stats_us(mj_ns), "trajectory_step_moving_replay": stats_us(traj_replay_ns),
+            "ft_step_replay": stats_us(ft_replay_ns), "mj_step_replay": stats_us(mj_replay_ns)}
 
 
 def print_services(r: dict) -> None:
     t = Table(f"1b. Service steps  ({r['steps']} closed-loop steps: a 10 cm goal, then a spiral overlay; median / p99)",
               "median / p99", "median / p99", "ratio med", "aim")
-    mj = r["mj_step"]
-    for name, key in (("TrajectoryGenerator.step while moving", "trajectory_step_moving"),
-                      ("FtEstimator.step", "ft_step")):
-        s = r[key]
+    for name, key, mj_key in (("TrajectoryGenerator.step while moving", "trajectory_step_moving", "mj_step"),
+                              ("  replayed alone", "trajectory_step_moving_replay", "mj_step_replay"),
+                              ("FtEstimator.step", "ft_step", "mj_step"),
+                              ("  replayed alone", "ft_step_replay", "mj_step_replay")):
+        s, mj = r[key], r[mj_key]
         t.row(name, fmt_us(s), "mujoco.mj_step (same model)", fmt_us(mj), f"{s['median_us'] / mj['median_us']:.2f}x",
               f"med <= 20 us {'ok' if s['median_us'] <= 20.0 else 'MISSED'}")
+    note("in the closed loop each step runs between the controller's and the plant's; replayed alone, a fresh "
+         "generator and estimator step the recorded states, each beside an mj_step of the same state")
 
 
 def _aim(ok: bool, text: str) -> str:
