@@ -124,6 +124,14 @@ def norm(values) -> float:
     return math.hypot(*(float(v) for v in values))
 
 
+def saturate_fields(update, warnings: list[str], names=None) -> dict[str, float | list[float]]:
+    """The fields of ``update`` that carry a value (all of ``CONTROLLER_BOUNDS``, or only ``names``), each
+    through ``saturate``: what the controller holds after taking the update. Raises ``OutOfBounds``."""
+    return {name: saturate(name, value, CONTROLLER_BOUNDS[name], warnings)
+            for name in (CONTROLLER_BOUNDS if names is None else names)
+            if (value := getattr(update, name)) is not None}
+
+
 def saturate_norm(name: str, values: list[float], limit: float, unit: str, warnings: list[str]) -> list[float]:
     """Scale ``values`` (finite) down to the Euclidean norm ``limit``, with a warning, when it is longer."""
     length = norm(values)

@@ -221,14 +221,10 @@ def confirming_get(bus: Bus, key: str, message: Message, timeout_s: float) -> Su
 
 def _stiffness_of(update: ControllerConfig) -> dict[str, Any]:
     """The stiffness fields ``update`` sets, as the controller holds them after saturating to its bounds."""
-    from common.bounds import CONTROLLER_BOUNDS, saturate
+    from common.bounds import saturate_fields
 
-    held = {}
-    for name in ("stiffness_translational_n_m", "stiffness_rotational_nm_rad", "stiffness_nullspace_nm_rad"):
-        value = getattr(update, name)
-        if value is not None:
-            held[name] = saturate(name, value, CONTROLLER_BOUNDS[name], [])
-    return held
+    return saturate_fields(update, [], ("stiffness_translational_n_m", "stiffness_rotational_nm_rad",
+                                        "stiffness_nullspace_nm_rad"))
 
 
 def effective_config(bus: Bus, key: str, timeout_s: float) -> ControllerConfig | None:

@@ -16,13 +16,12 @@ import msgspec
 import numpy as np
 
 from common.bounds import (
-    CONTROLLER_BOUNDS,
     WORKSPACE_CENTRE_BASE_M,
     WORKSPACE_RADIUS_M,
     WRENCH_FORCE_MAX_N,
     WRENCH_TORQUE_MAX_NM,
     OutOfBounds,
-    saturate,
+    saturate_fields,
     saturate_norm,
     saturate_symmetric,
 )
@@ -80,14 +79,10 @@ def _require_finite(message: Input) -> None:
 def validate_config(update: ControllerConfig, warnings: list[str]) -> ControllerConfig:
     """Return ``update`` with every given field saturated; raise ``Rejected`` for values below minimum."""
     _require_finite(update)
-    changes = {}
-    for name, bound in CONTROLLER_BOUNDS.items():
-        value = getattr(update, name)
-        if value is not None:
-            try:
-                changes[name] = saturate(name, value, bound, warnings)
-            except OutOfBounds as exc:
-                raise Rejected(str(exc)) from None
+    try:
+        changes = saturate_fields(update, warnings)
+    except OutOfBounds as exc:
+        raise Rejected(str(exc)) from None
     if update.nullspace_target_rad is not None:
         # Outside the joint limits it means nothing, and an absurd one overflowed the law's torque.
         changes["nullspace_target_rad"] = saturate_symmetric("nullspace_target_rad", update.nullspace_target_rad,
