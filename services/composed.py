@@ -25,7 +25,7 @@ from common.events import EventSink
 from common.keys import Keys
 from common.messages import ControllerStatus, Event, JointTorqueCommand, RobotState, SimTruth, TrajectoryStatus
 from common.robot_model import load_pinocchio
-from services.controller.node import ControllerNode
+from services.controller.node import ControllerNode, StepOutcome
 from services.scenario.node import ScenarioNode
 
 ROBOT_SERVICES = ("controller", "trajectory", "ft_estimator")
@@ -35,41 +35,41 @@ ROBOT_SERVICES = ("controller", "trajectory", "ft_estimator")
 class ReplyPathBus(Bus):
     """The bus as the controller node sees it inside the FRI gateway's reply path (the gateway's ``ReplyPath``):
     its subscription to the robot state is not made (the gateway calls ``answer`` with each state before replying,
-    which hands the state object to the node's step: it is not encoded and decoded again on the reply path), and
-    what it publishes is held until ``release``, after the reply, so that no other core runs before the reply is
-    sent; its command is also kept, for that reply. Everything else goes to the bus unchanged."""
+    which hands the state object to the node's step: it is not encoded and decoded again on the reply path, and
+    the command comes back as the object the step made), and the step's messages are encoded and put in
+    ``release``, after the reply, as is anything the node puts while answering, so that no other core runs
+    before the reply is sent. Everything else goes to the bus unchanged."""
 
     def __init__(self, bus: Bus, keys: Keys) -> None:
         self.bus, self.keys = bus, keys
-        self.on_state_message: Callable[[RobotState], None] | None = None
-        """The controller node's step on a state object (``ControllerNode.on_state``), set by the composition."""
-        self._command: bytes | None = None
+        self.controller: ControllerNode | None = None
+        """The controller node whose step answers each state, set by the composition."""
+        self._outcome: StepOutcome | None = None
         self._held: list[tuple[Callable[[bytes], None], bytes]] = []
         self._answering = False
 
     def answer(self, state: RobotState) -> JointTorqueCommand | None:
-        """The controller's command for ``state`` (None when it gave none, e.g. for a repeated state)."""
-        self._command = None
+        """The controller's command for ``state`` (None when it gave none, e.g. for an older state)."""
         self._answering = True
         try:
-            self.on_state_message(state)
+            self._outcome = self.controller.step_state(state)
         finally:
             self._answering = False
-        return None if self._command is None else decode(self._command, JointTorqueCommand)
+        return None if self._outcome is None else self._outcome.command
 
     def release(self) -> None:
-        """Publish, in order, what the controller put during the last ``answer``."""
+        """Publish, in order, what the controller put during the last ``answer``, then the step's messages."""
         held, self._held = self._held, []
         for put, payload in held:
             put(payload)
+        outcome, self._outcome = self._outcome, None
+        if outcome is not None:
+            self.controller.publish(outcome)
 
     def publisher(self, key: str, *, control: bool = False):
         put = self.bus.publisher(key, control=control)
-        is_command = key == self.keys.command
 
         def put_or_hold(payload: bytes) -> None:
-            if is_command:
-                self._command = payload
             if self._answering:  # on the reply path: after the reply
                 self._held.append((put, payload))
             else:  # an input's event or confirmation (a config put, say) goes out at once
@@ -114,7 +114,7 @@ class Composition:
         self.controller = ControllerNode(self.reply_path or bus, config, pin_model=model) \
             if "controller" in services else None
         if self.reply_path is not None:
-            self.reply_path.on_state_message = self.controller.on_state
+            self.reply_path.controller = self.controller
         self.trajectory = None
         if "trajectory" in services:
             from services.trajectory.node import TrajectoryNode

@@ -178,9 +178,16 @@ def decode_command(data: bytes, message: pb.CommandMessage | None = None, f: Fea
     return _parse(data, message if message is not None else pb.CommandMessage(), "command", COMMAND_MESSAGE_ID, f)
 
 
+def all_finite(values: list[float]) -> bool:
+    """Whether every value is finite: one sum (NaN and inf make ``sum - sum`` NaN), element by element only when the
+    sum itself overflowed, so that large finite values are never refused."""
+    total = sum(values)
+    return total - total == 0.0 or all(math.isfinite(v) for v in values)
+
+
 def joint_values(vector: pb.JointVector, field: str) -> list[float]:
     """The 7 finite values of a joint vector; ``FriWireError`` naming ``field`` otherwise."""
-    values = list(vector.value)
+    values = vector.value[:]  # a slice is one C call; list() walks the container in Python's iterator protocol
     if len(values) != N_JOINTS:
         raise FriWireError(f"{field} has {len(values)} values, not {N_JOINTS}")
     for i, v in enumerate(values):
@@ -193,10 +200,11 @@ def joint_values(vector: pb.JointVector, field: str) -> list[float]:
 
 
 def _check_joint_vector(vector: pb.JointVector, field: str, errors: list[str]) -> None:
-    n = len(vector.value)
+    values = vector.value[:]
+    n = len(values)
     if n != N_JOINTS:
         errors.append(f"{field} has {n} values; the robot needs exactly {N_JOINTS}")
-    elif not all(math.isfinite(v) for v in vector.value):
+    elif not all_finite(values):
         errors.append(f"{field} holds a non-finite value")
 
 

@@ -10,18 +10,37 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Sequence
+from typing import NamedTuple
 
 from common.bus import Bus, serve_input
 from common.codec import InvalidMessage, decode, encode
 from common.config import StackConfig
 from common.events import EventSink
 from common.keys import Keys
-from common.messages import ControllerConfig, PoseReference, RobotState, WrenchCommand
+from common.messages import (
+    ControllerConfig,
+    ControllerStatus,
+    Event,
+    JointTorqueCommand,
+    PoseReference,
+    RobotState,
+    WrenchCommand,
+)
 from common.robot_model import load_pinocchio
 from services.controller.core import SOURCE, ImpedanceController, Rejected
 
 #: A state this many steps older than the newest one means a restarted clock, not a late datagram.
 RESTART_GAP = 100
+
+
+class StepOutcome(NamedTuple):
+    """What one state's step gives: the command, the status (None for a repeated state, answered with the same
+    command again) and the events."""
+
+    command: JointTorqueCommand
+    status: ControllerStatus | None
+    events: Sequence[Event]
 
 
 class ControllerNode:
@@ -31,7 +50,7 @@ class ControllerNode:
         self.events = EventSink(bus, self.keys, SOURCE)
         self._lock = threading.Lock()
         self._last_seq = -1
-        self._last_command: bytes | None = None
+        self._last_command: JointTorqueCommand | None = None
         self.steps = 0
         self.inputs_received = 0
         """Inputs taken so far, reported with each step (where each took effect, for a re-run)."""
@@ -81,7 +100,14 @@ class ControllerNode:
             self.on_state(state)
 
     def on_state(self, state: RobotState) -> None:
-        """One robot state, decoded and checked already (``_on_state``, or the FRI reply path that built it)."""
+        """One robot state, decoded and checked already (``_on_state``): the step, then its messages."""
+        outcome = self.step_state(state)
+        if outcome is not None:
+            self.publish(outcome)
+
+    def step_state(self, state: RobotState) -> StepOutcome | None:
+        """The step on one state, nothing published yet (``publish`` does that): the FRI reply path replies with
+        the command before the status is encoded or anything is put. None: no answer (an older state)."""
         with self._lock:
             if self._last_command is not None and state.seq + RESTART_GAP < self._last_seq:
                 # The step count went back: the gateway restarted. Start again, bumpless, at the measured pose.
@@ -91,17 +117,20 @@ class ControllerNode:
                 self._last_seq, self._last_command = -1, None
             if state.seq <= self._last_seq and self._last_command is not None:
                 # A repeated state (the gateway re-sends when it waited too long): same answer again.
-                if state.seq == self._last_seq:
-                    self._put_command(self._last_command)
-                return
+                return StepOutcome(self._last_command, None, ()) if state.seq == self._last_seq else None
             t0 = time.perf_counter_ns()
             result = self.core.step(state)
             result.status.tick_compute_us = (time.perf_counter_ns() - t0) * 1e-3
             result.status.inputs_received = self.inputs_received
             self._last_seq = state.seq
-            self._last_command = encode(result.command)
+            self._last_command = result.command
             self.steps += 1
-        self._put_command(self._last_command)
-        self._put_status(encode(result.status))
-        for event in result.events:
+        return StepOutcome(result.command, result.status, result.events)
+
+    def publish(self, outcome: StepOutcome) -> None:
+        """Put a step's command, then its status and events."""
+        self._put_command(encode(outcome.command))
+        if outcome.status is not None:
+            self._put_status(encode(outcome.status))
+        for event in outcome.events:
             self.events.publish(event)

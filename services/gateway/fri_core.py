@@ -99,6 +99,8 @@ class FriGatewayCore(SessionTracking, CommandShaping, ReplyAndState):
         self._last_rx_ns: int | None = None
         self._throttle: dict[str, tuple[int, int]] = {}
         self._reported: dict[str, int | str] = {}
+        self._reported_values: tuple = ()
+        """What ``_bookkeep`` last compared, at once: events are looked for only when it changes."""
         self._book_pending = False
         self.events: list[Event] = []
         self._poses: tuple[Pose, Pose] | None = None

@@ -72,7 +72,7 @@ def _drive_summary(drives) -> str:
 
 def _joints(vector: pb.JointVector, field: str) -> list[float]:
     """The 7 finite values of a joint vector (fast path; the detailed reason comes from ``wire.joint_values``)."""
-    values = list(vector.value)
+    values = vector.value[:]  # one C call (list() iterates the container in Python's protocol: 3x the cost)
     if len(values) == N_JOINTS:
         total = sum(values)
         if total - total == 0.0:  # NaN and inf (also a sum overflowing to inf) fail this
@@ -83,8 +83,9 @@ def _joints(vector: pb.JointVector, field: str) -> list[float]:
 class SessionTracking:
     """Checks, accepts and books monitoring messages; follows the session state machine."""
 
-    def _check(self, msg: pb.MonitoringMessage) -> tuple[list[float] | None, list[float] | None]:
-        """Everything that can reject the message, before anything changes. Returns (q, ipo_q)."""
+    def _check(self, msg: pb.MonitoringMessage) -> tuple[list[float] | None, ...]:
+        """Everything that can reject the message, before anything changes. Returns the joint vectors it read, each
+        once: (q, ipo_q, measured torque, external torque, commanded torque, commanded joint position)."""
         if not msg.HasField("connection_info"):
             raise FriWireError("no connection_info: the session state is unknown")
         session = msg.connection_info.session_state
@@ -97,9 +98,14 @@ class SessionTracking:
             q = _joints(md.measured_joint_position, "monitor_data.measured_joint_position")
         elif session != IDLE:
             raise FriWireError("no monitor_data.measured_joint_position outside IDLE")
-        for field in ("measured_torque", "external_torque", "commanded_torque", "commanded_joint_position"):
-            if md.HasField(field):
-                _joints(getattr(md, field), f"monitor_data.{field}")
+        tau_measured = _joints(md.measured_torque, "monitor_data.measured_torque") \
+            if md.HasField("measured_torque") else None
+        tau_external = _joints(md.external_torque, "monitor_data.external_torque") \
+            if md.HasField("external_torque") else None
+        tau_commanded = _joints(md.commanded_torque, "monitor_data.commanded_torque") \
+            if md.HasField("commanded_torque") else None
+        q_commanded = _joints(md.commanded_joint_position, "monitor_data.commanded_joint_position") \
+            if md.HasField("commanded_joint_position") else None
         ipo_q = None
         ipo = msg.ipo_data
         if ipo.HasField("joint_position"):
@@ -111,10 +117,10 @@ class SessionTracking:
             raise FriWireError("COMMANDING_WAIT without ipo_data.joint_position: nothing to mirror")
         if md.HasField("external_force") and len(md.external_force.element) != 6:
             raise FriWireError(f"monitor_data.external_force has {len(md.external_force.element)} values, not 6")
-        return q, ipo_q
+        return q, ipo_q, tau_measured, tau_external, tau_commanded, q_commanded
 
-    def _accept(self, msg: pb.MonitoringMessage, parsed: tuple[list[float] | None, list[float] | None], dropped: int) -> None:
-        q, ipo_q = parsed
+    def _accept(self, msg: pb.MonitoringMessage, parsed: tuple[list[float] | None, ...], dropped: int) -> None:
+        q, ipo_q, tau_measured, tau_external, tau_commanded, q_commanded = parsed
         r = self.robot
         ci, md, ipo, info = msg.connection_info, msg.monitor_data, msg.ipo_data, msg.robot_info
         counter = msg.header.sequence_counter
@@ -150,7 +156,9 @@ class SessionTracking:
         r.safety = info.safety_state if info.HasField("safety_state") else SAFETY_NORMAL
         r.command_mode = ipo.command_mode if ipo.HasField("command_mode") else -1
         r.ipo_q = ipo_q
-        r.q_commanded = list(md.commanded_joint_position.value) if md.HasField("commanded_joint_position") else None
+        r.q_commanded = q_commanded
+        # Read by the check already; only the published state needs them.
+        r.tau_measured, r.tau_external, r.tau_commanded = tau_measured, tau_external, tau_commanded
         self._book_pending = True
         # Velocity: low-passed finite difference over the robot's own time step.
         if q is not None:
@@ -176,13 +184,15 @@ class SessionTracking:
         r.operation_mode = info.operation_mode if info.HasField("operation_mode") else -1
         r.control_mode = info.control_mode if info.HasField("control_mode") else -1
         r.overlay_type = ipo.overlay_type if ipo.HasField("overlay_type") else -1
-        r.drives = tuple(info.drive_state)
-        r.drive = _drive_summary(r.drives)
+        drives = tuple(info.drive_state[:])
+        if drives != r.drives:
+            r.drives, r.drive = drives, _drive_summary(drives)
         r.tracking = ipo.tracking_performance if ipo.HasField("tracking_performance") else 0.0
-        r.tau_measured = list(md.measured_torque.value) if md.HasField("measured_torque") else None
-        r.tau_external = list(md.external_torque.value) if md.HasField("external_torque") else None
-        r.tau_commanded = list(md.commanded_torque.value) if md.HasField("commanded_torque") else None
-        r.wrench = list(md.external_force.element) if md.HasField("external_force") else None
+        r.wrench = md.external_force.element[:] if md.HasField("external_force") else None
+        reported = (r.session, r.quality, r.safety, r.operation_mode, r.control_mode, r.command_mode, r.drive)
+        if reported == self._reported_values:
+            return  # nothing the robot reports changed: no event (the common case, every message)
+        self._reported_values = reported
         commanding = r.session >= COMMANDING_WAIT
         for label, value, names, level in (
             ("session state", r.session, wire.SESSION_STATES, "info"),
