@@ -262,7 +262,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="shorter runs (noisier)")
     parser.add_argument("--json", metavar="OUT", help="also write the figures as JSON")
     parser.add_argument("--period-ms", type=int, default=1, help="fri-mock's send period (default: 1)")
-    parser.add_argument("--spin-us", type=float, default=0.0, help="[fri] spin_us of the gateway (default: 0)")
+    parser.add_argument("--spin-us", type=float, default=250.0,
+                        help="[fri] spin_us of the gateway (default: 250, the cap under SCHED_FIFO at 1 ms)")
     parser.add_argument("--priority", type=int, default=None,
                         help="[fri] thread_priority of the gateway (default: one run with 0, one with 50)")
     parser.add_argument("--layout", choices=["split", "composed", "both"], default="both",

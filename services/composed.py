@@ -170,8 +170,11 @@ class RobotProcess:
             # so it is batched (still reliable and never dropped) instead of one write per message and peer, which
             # made each put wait on zenoh's transmit queue and halved the lockstep rate of ``impctl up``.
             remote.express = False
+        # Beside a SCHED_FIFO FRI thread the bus's own threads run under SCHED_FIFO one level below it: the normal
+        # scheduler would otherwise stop one of them for a whole time slice (ms) while it holds the interpreter.
+        fifo = config.fri.thread_priority if config.gateway.backend == "fri" else 0
         self.bus = BridgedBus(remote, deferred=True, lossless=not on_clock, outbox_limit=20000 if on_clock else 2000,
-                              on_outbox_drop=self._outbox_dropped)
+                              on_outbox_drop=self._outbox_dropped, thread_priority=max(1, fifo - 1) if fifo else 0)
         self._events = EventSink(self.bus, keys, "robot_process")
         self._drop_reported_at_s = -1e9
         self._drops_reported = 0

@@ -505,3 +505,62 @@ def test_fri_spin_reads_from_shortly_before_the_next_message_is_due_and_blocks_a
         robot.close()
         node.sock.close()
         bus.close()
+
+
+def test_under_sched_fifo_the_spin_is_capped_and_the_bridged_bus_threads_run_one_level_below():
+    """A SCHED_FIFO thread that spins through most of each period exhausts the kernel's real-time budget (95 % of
+    every second by default) and is then stopped for the rest of the second: under ``thread_priority`` the spin is
+    capped to a quarter of the send period, said in the ``fri_priority`` event. The composed robot process runs its
+    bus threads under SCHED_FIFO one level below, so the normal scheduler never parks one holding the interpreter.
+    Where the kernel refuses SCHED_FIFO, nothing is capped and the event says why."""
+    import os
+    import threading
+
+    import msgspec
+
+    from common.bus import LocalBus
+    from common.bus.bridged import BridgedBus
+    from common.config import StackConfig
+    from services.composed import Composition
+    from tests.test_fri_processes import free_udp_port
+
+    config = msgspec.convert({"gateway": {"backend": "fri", "mode": "realtime"},
+                              "fri": {"bind_address": "127.0.0.1", "port": free_udp_port(), "spin_us": 600.0,
+                                      "thread_priority": 20}}, StackConfig)
+    bus = LocalBus()
+    events = []
+    bus.subscribe("lab/iiwa/events", lambda k, p: events.append(p))
+    node = Composition(bus, config).gateway
+    granted = []
+
+    def fifo_thread():
+        node._run_under_fifo()
+        granted.append(os.sched_getscheduler(0) == os.SCHED_FIFO)
+
+    try:
+        worker = threading.Thread(target=fifo_thread)
+        worker.start()
+        worker.join(5.0)
+        text = b" ".join(events).decode()
+        assert granted and "fri_priority" in text
+        if granted[0]:
+            assert node._spin_ns == 250_000  # a quarter of the 1 ms default send period
+            assert "spin_us 600 capped to 250 us" in text
+        else:
+            assert node._spin_ns == 600_000 and "refused" in text
+    finally:
+        node.sock.close()
+        bus.close()
+
+    bridged = BridgedBus(LocalBus(), deferred=True, thread_priority=19)
+    try:
+        time.sleep(0.2)
+        policies = {t.name: os.sched_getscheduler(t.native_id) for t in bridged._threads}
+        assert set(policies) == {"bus-inbox", "bus-outbox"}
+        if bridged.threads_priority_refused:
+            assert set(policies.values()) == {os.SCHED_OTHER}
+        else:
+            assert set(policies.values()) == {os.SCHED_FIFO}
+            assert {os.sched_getparam(t.native_id).sched_priority for t in bridged._threads} == {19}
+    finally:
+        bridged.close()

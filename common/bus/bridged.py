@@ -26,6 +26,7 @@ finds the outbox full waits until the outbox thread has sent half of it.
 from __future__ import annotations
 
 import collections
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -42,9 +43,14 @@ Target = Callback | None
 
 class BridgedBus(LocalBus):
     def __init__(self, remote: Bus, *, deferred: bool = False, lossless: bool = False, outbox_limit: int = 20000,
-                 on_outbox_drop: Callable[[int], None] | None = None) -> None:
+                 on_outbox_drop: Callable[[int], None] | None = None, thread_priority: int = 0) -> None:
         super().__init__()
         self.remote = remote
+        self.thread_priority = thread_priority
+        """1..99: the inbox and outbox threads run under SCHED_FIFO at this priority (beside a SCHED_FIFO control
+        thread, so that the normal scheduler never stops one of them while it holds the interpreter the control
+        thread waits for); 0: the normal scheduler. ``threads_priority_refused`` says why it was refused."""
+        self.threads_priority_refused = ""
         self._lock = threading.Lock()
         self._items: collections.deque[tuple[str, bytes, Target]] = collections.deque()
         self._busy = False
@@ -107,8 +113,16 @@ class BridgedBus(LocalBus):
                 self.on_outbox_drop(self.outbox_dropped)
         self._outbox_ready.set()
 
+    def _prioritise(self) -> None:
+        if self.thread_priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.thread_priority))
+            except (OSError, AttributeError) as exc:
+                self.threads_priority_refused = str(exc)
+
     def _outbox_loop(self) -> None:
         assert self._outbox is not None
+        self._prioritise()
         while not self._stop.is_set():
             self._outbox_ready.wait(0.2)
             self._outbox_ready.clear()
@@ -170,6 +184,7 @@ class BridgedBus(LocalBus):
         self._inbox_ready.set()
 
     def _inbox_loop(self) -> None:
+        self._prioritise()
         while not self._stop.is_set():
             self._inbox_ready.wait(0.2)
             self._inbox_ready.clear()

@@ -44,6 +44,11 @@ from common.messages import FriResume, JointTorqueCommand, RobotState
 from services.gateway.fri_core import SOURCE, FriGatewayCore, PinocchioKinematics
 
 
+def fifo_spin_cap_s(send_period_s: float) -> float:
+    """The longest spin a SCHED_FIFO UDP thread may do per send period (see ``FriGatewayNode._run_under_fifo``)."""
+    return 0.25 * send_period_s
+
+
 class ReplyPath(Protocol):
     """The controller inside the reply path."""
 
@@ -81,6 +86,8 @@ class FriGatewayNode:
         self._pending: tuple[bytes, tuple, int] | None = None
         self._due_ns: int | None = None
         """When the next monitoring message is due (perf_counter_ns), for ``[fri] spin_us``."""
+        self._spin_ns = int(self.cfg.spin_us * 1000)
+        """The spin in force: ``spin_us``, capped under SCHED_FIFO (``_run_under_fifo``)."""
         self._outbox: collections.deque = collections.deque()
         self._out_ready = threading.Event()
         self._out_dropped = 0
@@ -135,7 +142,7 @@ class FriGatewayNode:
         With ``spin_us``, the wait for the next monitoring message ends ``spin_us`` before it is due (the last one's
         arrival plus the send period): from there the socket is read in a loop until it comes (at most ``spin_us``
         past its due time), so the reply does not wait for an idle vCPU to wake (100-300 us on this kind of VM)."""
-        spin_ns = int(self.cfg.spin_us * 1000)
+        spin_ns = self._spin_ns
         if spin_ns and self._due_ns is not None:
             wait_s = (self._due_ns - spin_ns - time.perf_counter_ns()) * 1e-9
             if wait_s > 0.0:
@@ -162,7 +169,7 @@ class FriGatewayNode:
         except (BlockingIOError, InterruptedError):
             return None
         arrived_ns = stamps.arrival_ns(anc)
-        if self.cfg.spin_us:
+        if self._spin_ns:
             period_ns = int(self.core.robot.send_period_s * 1e9) if self.core.robot.send_period_s else \
                 self.cfg.default_send_period_ms * 1_000_000
             # The kernel's arrival stamp on the perf_counter clock: due one period after it, not after this read.
@@ -184,14 +191,29 @@ class FriGatewayNode:
                 self._pending = newer  # another sender: handled next
                 return got, dropped
 
+    def _run_under_fifo(self) -> None:
+        """SCHED_FIFO for this thread (``[fri] thread_priority``), with the spin capped to a quarter of the send
+        period: the kernel lets real-time threads use only ``sched_rt_runtime_us`` of every ``sched_rt_period_us``
+        (95 % by default) and then stops them for the rest of that second. A thread that spins through most of each
+        period reaches that budget and stands still for up to 50 ms every second, which ends any FRI session."""
+        priority = self.cfg.thread_priority
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (OSError, AttributeError) as exc:
+            self.events.emit("warning", "fri_priority", f"SCHED_FIFO {priority} refused ({exc}): "
+                             "the UDP thread runs under the normal scheduler")
+            return
+        text = f"UDP thread runs under SCHED_FIFO {priority}"
+        cap_ns = int(fifo_spin_cap_s(self.cfg.default_send_period_ms * 1e-3) * 1e9)
+        if self._spin_ns > cap_ns:
+            text += (f"; spin_us {self.cfg.spin_us:g} capped to {cap_ns / 1000:g} us (a quarter of the send period), "
+                     "so that spinning never exhausts the kernel's real-time budget")
+            self._spin_ns = cap_ns
+        self.events.emit("info", "fri_priority", text)
+
     def _loop(self) -> None:
         if self.cfg.thread_priority:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.cfg.thread_priority))
-                self.events.emit("info", "fri_priority", f"UDP thread runs under SCHED_FIFO {self.cfg.thread_priority}")
-            except (OSError, AttributeError) as exc:
-                self.events.emit("warning", "fri_priority", f"SCHED_FIFO {self.cfg.thread_priority} refused ({exc}): "
-                                 "the UDP thread runs under the normal scheduler")
+            self._run_under_fifo()
         while not self._stop.is_set():
             try:
                 self._cycle()
