@@ -42,7 +42,7 @@ from common.fri.wire import (
     N_JOINTS,
     FriWireError,
 )
-from common.messages import Event, JointTorqueCommand, Pose
+from common.messages import Event, JointTorqueCommand, RobotState
 from common.robot_model import VELOCITY_LIMIT_RAD_S
 from services.gateway.fri_output import Kinematics, PinocchioKinematics, ReplyAndState
 from services.gateway.fri_safety import CommandShaping
@@ -60,6 +60,9 @@ class FriGatewayCore(SessionTracking, CommandShaping, ReplyAndState):
         self.kinematics = kinematics
         self._vmax = [float(v) for v in VELOCITY_LIMIT_RAD_S]
         self._tau_max = [float(v) for v in self.cfg.torque_limit_nm]
+        # The smallest per-joint limits: a vector within them needs no look at each joint (the common case).
+        self._vmax_least = min(self._vmax)
+        self._tau_max_least = min(self._tau_max)
         self._msg = pb.MonitoringMessage()
         self._taken = self._msg
         self._reply = pb.CommandMessage()
@@ -103,8 +106,9 @@ class FriGatewayCore(SessionTracking, CommandShaping, ReplyAndState):
         """What ``_bookkeep`` last compared, at once: events are looked for only when it changes."""
         self._book_pending = False
         self.events: list[Event] = []
-        self._poses: tuple[Pose, Pose] | None = None
-        self._poses_of: list[float] | None = None
+        self._control_state: RobotState | None = None
+        self._control_state_of: list[float] | None = None
+        """The message (its q list) ``_control_state`` was built for: once per message, before and after the reply."""
 
     # -- events -----------------------------------------------------------------------------------------
 

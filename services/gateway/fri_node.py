@@ -268,7 +268,7 @@ class FriGatewayNode:
         core = self.core
         if not core.take_datagram(data, now_ns, dropped):
             return None
-        state = core.state()
+        state = core.control_state()
         if state is not None:
             try:
                 command = self.reply_path.answer(state)

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from typing import Protocol
 
+import msgspec
+
 from common.fri import fri_messages_pb2 as pb
 from common.fri import wire
 from common.messages import FriStatus, Pose, RobotState
@@ -139,20 +141,14 @@ class ReplyAndState:
         return bool(self._hold_reason)
 
     def state(self) -> RobotState | None:
-        """The robot state of the last accepted message (after its reply), or None before the first one with q."""
+        """The robot state of the last accepted message (after its reply), or None before the first one with q: the
+        control state completed with what the reply decided (the torque sent, the hold, the command counts) and the
+        session's report (``fri``)."""
         self._bookkeep()
-        r = self.robot
-        if r.q is None:
+        base = self.control_state()
+        if base is None:
             return None
-        zeros = [0.0] * wire.N_JOINTS
-        if self.kinematics is not None:
-            if self._poses_of is not r.q:  # once per message, also when asked before and after the reply
-                self._poses, self._poses_of = self.kinematics.poses(r.q), r.q
-            flange, tool = self._poses
-        else:
-            flange = tool = Pose([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
-        sign = float(self.cfg.external_torque_sign)
-        tau_ext = [sign * t for t in r.tau_external] if r.tau_external is not None else zeros
+        r = self.robot
         fri = FriStatus(
             version=self.cfg.version,
             session_state=wire.SESSION_STATES[r.session],
@@ -180,7 +176,28 @@ class ReplyAndState:
             datagrams_rejected=self.rejected,
             monitoring_lost=self.lost,
         )
-        return RobotState(
+        return msgspec.structs.replace(base, tau_commanded_nm=self._tau_sent, holding=self.holding,
+                                       cycles_fresh=self.fresh, cycles_late=self.late, cycles_missed=self.missed, fri=fri)
+
+    def control_state(self) -> RobotState | None:
+        """What the controller is given in the reply path, before the reply: the robot state of the last accepted
+        message as the reply finds it (the torque last sent, the hold and counts so far), without the session's
+        report (``fri`` is None: nothing in the controller reads it; ``state`` adds it after the reply). Built once
+        per message; None before the first message with q."""
+        r = self.robot
+        if r.q is None:
+            return None
+        if self._control_state_of is r.q and self._control_state.seq == self.seq:
+            return self._control_state
+        zeros = [0.0] * wire.N_JOINTS
+        if self.kinematics is not None:
+            flange, tool = self.kinematics.poses(r.q)
+        else:
+            flange = tool = Pose([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
+        sign = float(self.cfg.external_torque_sign)
+        tau_ext = [sign * t for t in r.tau_external] if r.tau_external is not None else zeros
+        self._control_state_of = r.q
+        self._control_state = RobotState(
             seq=self.seq,
             stamp_ns=self.stamp_ns,
             source=SOURCE,
@@ -198,5 +215,5 @@ class ReplyAndState:
             cycles_late=self.late,
             cycles_missed=self.missed,
             sample_time_s=r.send_period_s,
-            fri=fri,
         )
+        return self._control_state

@@ -89,14 +89,15 @@ class CommandShaping:
             self.fresh += 1
         else:
             self.late += 1
-        out = []
+        ramp = self._ramp
+        out = [t * ramp for t in cmd.tau_nm]
+        if max(out) <= self._tau_max_least and min(out) >= -self._tau_max_least:
+            return out  # within every joint's limit: the common case, without a loop over the joints
         clamped = []
-        for i, (t, lim) in enumerate(zip(cmd.tau_nm, self._tau_max, strict=True)):
-            t *= self._ramp
+        for i, (t, lim) in enumerate(zip(out, self._tau_max, strict=True)):
             if t > lim or t < -lim:
                 clamped.append(f"tau[{i}] {t:.1f} -> {math.copysign(lim, t):g} N m")
-                t = math.copysign(lim, t)
-            out.append(t)
+                out[i] = math.copysign(lim, t)
         if clamped:
             self._emit("warning", "fri_torque_clamped", "overlay torque clamped: " + ", ".join(clamped), now_ns=now_ns)
         return out
@@ -108,6 +109,10 @@ class CommandShaping:
             return q
         dt = max(1, self.seq - self._q_sent_seq) * self.robot.send_period_s
         frac = self.cfg.position_step_fraction
+        steps = [a - b for a, b in zip(q, prev, strict=True)]
+        least = frac * self._vmax_least * dt
+        if max(steps) <= least and min(steps) >= -least:
+            return [b + step for b, step in zip(prev, steps, strict=True)]  # every step within the slowest joint's: no limit
         out = []
         limited = []
         for i, (a, b, vmax) in enumerate(zip(q, prev, self._vmax, strict=True)):
@@ -124,6 +129,9 @@ class CommandShaping:
 
     def _check_velocity(self) -> None:
         frac = self.cfg.velocity_limit_fraction
+        least = frac * self._vmax_least
+        if max(self.dq) <= least and min(self.dq) >= -least:
+            return  # every joint slower than the slowest joint's limit
         for i, (v, vmax) in enumerate(zip(self.dq, self._vmax, strict=True)):
             if abs(v) > frac * vmax:
                 self._latched = "velocity_limit"
