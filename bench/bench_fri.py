@@ -103,7 +103,41 @@ def bench_core(n: int) -> dict:
         state_ns.append(c - b)
     return {"on_datagram": stats(np.asarray(reply_ns) * 1e-3), "state_and_encode": stats(np.asarray(state_ns) * 1e-3),
             "message_bytes": len(messages[-1]), "mock_tick": stats(np.asarray(tick_ns) * 1e-3),
-            "mock_take_reply": stats(np.asarray(take_ns) * 1e-3)}
+            "mock_take_reply": stats(np.asarray(take_ns) * 1e-3), "reply_path": bench_reply_path(config, messages)}
+
+
+def bench_reply_path(mock_config, messages: list[bytes]) -> dict:
+    """The composed robot process's cycle in this process, on the recorded messages: the node's own reply path
+    (take the message, the control state, the controller's step, the reply) and what follows the reply (the
+    published state, which runs the trajectory generator and the FT estimator on the in-process bus, then the
+    controller's messages). No sockets: the phases the reply latency is made of, without waking or the GIL."""
+    from common.bus import LocalBus
+    from common.config import StackConfig
+    from services.composed import Composition
+
+    config = msgspec.convert({"gateway": {"backend": "fri", "mode": "realtime"},
+                              "fri": {"bind_address": "127.0.0.1", "port": free_port(socket.SOCK_DGRAM)},
+                              "fri_mock": msgspec.to_builtins(mock_config.fri_mock)}, StackConfig)
+    bus = LocalBus()
+    node = Composition(bus, config).gateway
+    core = node.core
+    before_ns, after_ns = [], []
+    clock = time.perf_counter_ns
+    try:
+        for i, data in enumerate(messages):
+            now_ns = i * 1_000_000
+            a = clock()
+            reply = node._answer(data, now_ns, 0)
+            b = clock()
+            node._publish(core.state() if core.accepted else None, core.drain_events())
+            node._release()
+            c = clock()
+            if reply is not None and i >= len(messages) // 5:  # after the start guard and the first steps
+                before_ns.append(b - a)
+                after_ns.append(c - b)
+    finally:
+        node.sock.close()
+    return {"before_reply": stats(np.asarray(before_ns) * 1e-3), "after_reply": stats(np.asarray(after_ns) * 1e-3)}
 
 
 # -- 2. the reference: a raw UDP echo between two processes ---------------------------------------------------
@@ -283,6 +317,11 @@ def main(argv: list[str] | None = None) -> int:
           f"{core['message_bytes']} B each)")
     print(f"  on_datagram (decode, checks, reply)      median / p99 {fmt(core['on_datagram'])}")
     print(f"  state() + JSON encode, after the reply     median / p99 {fmt(core['state_and_encode'])}")
+    rp = core["reply_path"]
+    print("  composed reply path (take, control state, controller step, reply)  median / p99 "
+          f"{fmt(rp['before_reply'])}")
+    print("    after the reply (published state: trajectory, FT estimator; the controller's messages)  median / p99 "
+          f"{fmt(rp['after_reply'])}")
     print("  fri-mock's own cycle, in process (what the emulated controller costs this machine per send period):")
     print(f"    tick (close the cycle, walk the session, step the plant, build the message)  median / p99 "
           f"{fmt(core['mock_tick'])}")

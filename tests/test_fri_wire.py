@@ -413,3 +413,47 @@ def test_committed_generated_module_matches_the_proto():
     version_line = [line for line in fresh.splitlines() if line.startswith("# Protobuf Python Version")]
     if version_line and version_line[0] in committed:
         assert committed == fresh
+
+
+# -- the gateway's direct reply encoder -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("version", ["1.15", "2.7"])
+def test_the_direct_joint_command_encoder_writes_what_protobuf_writes_byte_for_byte(version):
+    """``wire.encode_joint_command`` writes the gateway's usual reply (header, joint position and/or joint torque)
+    without protobuf objects: the same bytes as ``encode_command`` for counters across every varint length and
+    values of every kind (signed zero, subnormal, huge, integral), with or without each vector, framed for 2.7;
+    a vector that is not 7 finite values gives None (then ``encode_command`` names what is wrong)."""
+    import random
+
+    f = wire.features(version)
+    rng = random.Random(11)
+    specials = [0.0, -0.0, 5e-324, -2.2e-308, 1.7e308, -1.0, 3.0, 1e-9, math.pi]
+    counters = [0, 1, 127, 128, 16383, 16384, 2**21, 2**28, 2**32 - 1]
+    checked = 0
+    for i in range(400):
+        client, reflected = rng.choice(counters + [rng.randrange(2**32)]), rng.choice(counters + [rng.randrange(2**32)])
+        vectors = [[rng.choice(specials) if rng.random() < 0.3 else rng.uniform(-300.0, 300.0) for _ in range(7)]
+                   for _ in range(2)]
+        q = vectors[0] if i % 4 in (0, 1) else None
+        tau = vectors[1] if i % 4 in (0, 2) else None
+        message = pb.CommandMessage()
+        message.header.message_id = COMMAND_MESSAGE_ID
+        message.header.sequence_counter = client
+        message.header.reflected_sequence_counter = reflected
+        if q is not None:
+            message.command_data.joint_position.value.extend(q)
+        if tau is not None:
+            message.command_data.joint_torque.value.extend(tau)
+        direct = wire.encode_joint_command(client, reflected, q, tau, f)
+        assert direct == wire.encode_command(message, f), (client, reflected, q, tau)
+        checked += 1
+        if f.framed:
+            assert direct[:4] == struct.pack("<I", len(direct) - 8)
+    assert checked == 400
+    good = [0.1] * 7
+    for bad in ([0.1] * 6, [0.1] * 8, [0.1] * 6 + [math.nan], [math.inf] + [0.1] * 6):
+        assert wire.encode_joint_command(1, 2, bad, good, f) is None
+        assert wire.encode_joint_command(1, 2, good, bad, f) is None
+    # Large finite values whose sum overflows are still sent.
+    assert wire.encode_joint_command(1, 2, [1.7e308] * 7, None, f) is not None

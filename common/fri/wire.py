@@ -270,6 +270,44 @@ def encode_command(message: pb.CommandMessage, f: Features) -> bytes:
     return _serialize(message, errors, f)
 
 
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while value > 0x7F:
+        out.append((value & 0x7F) | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)
+
+
+#: ``JointVector.value`` is repeated and not packed: a tag (field 1, 64-bit: 0x09) before each of the 7 doubles.
+_JOINT_VECTOR = struct.Struct("<" + "Bd" * N_JOINTS)
+_JOINT_VECTOR_FIELD = {1: b"\x0a" + _varint(_JOINT_VECTOR.size), 3: b"\x1a" + _varint(_JOINT_VECTOR.size)}
+_COMMAND_HEADER_START = b"\x08" + _varint(COMMAND_MESSAGE_ID) + b"\x10"
+
+
+def _joint_vector(field: int, v: list[float]) -> bytes:
+    return _JOINT_VECTOR_FIELD[field] + _JOINT_VECTOR.pack(9, v[0], 9, v[1], 9, v[2], 9, v[3], 9, v[4], 9, v[5], 9, v[6])
+
+
+def encode_joint_command(sequence_counter: int, reflected_sequence_counter: int, joint_position: list[float] | None,
+                         joint_torque: list[float] | None, f: Features) -> bytes | None:
+    """The datagram of a command holding a header and at most a joint position and a joint torque, the gateway's
+    reply on every step: byte for byte what ``encode_command`` writes for that message (tested), without building
+    it (the protobuf objects cost more than the reply's other work together). None when a vector is not
+    ``N_JOINTS`` finite values: ``encode_command`` then says what is wrong."""
+    header = _COMMAND_HEADER_START + _varint(sequence_counter) + b"\x18" + _varint(reflected_sequence_counter)
+    message = b"\x0a" + _varint(len(header)) + header
+    if joint_position is not None or joint_torque is not None:
+        data = b""
+        for field, values in ((1, joint_position), (3, joint_torque)):
+            if values is not None:
+                if len(values) != N_JOINTS or not all_finite(values):
+                    return None
+                data += _joint_vector(field, values)
+        message += b"\x12" + _varint(len(data)) + data
+    return frame(message) if f.framed else message
+
+
 def encode_monitoring(message: pb.MonitoringMessage, f: Features) -> bytes:
     """The datagram of a monitoring message (fri-mock's side) with the same limit, version and framing rules."""
     errors: list[str] = []

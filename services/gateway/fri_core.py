@@ -144,7 +144,7 @@ class FriGatewayCore(SessionTracking, CommandShaping, ReplyAndState):
 
     def take_datagram(self, data: bytes, now_ns: int, dropped: int = 0) -> bool:
         """The first half of ``on_datagram``: check and accept the message (False: rejected, nothing changed).
-        Between the halves ``state()`` already describes it, so a command computed from that state can be
+        Between the halves ``control_state()`` already describes it, so a command computed from that state can be
         submitted and carried by the reply that ``reply`` then builds."""
         self._bookkeep()  # of the previous message, before its parse is overwritten
         self._replied = False

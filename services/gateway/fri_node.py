@@ -8,8 +8,9 @@ Arrival times are the kernel's receive timestamps (SO_TIMESTAMPNS), so the reply
 ``RobotState.fri.reply_latency_us`` includes waking this thread.
 
 Composed with the controller (``reply_path``), the command is computed inside the reply path: each accepted
-monitoring message becomes a robot state, ``reply_path.answer`` turns that state into the controller's command,
-and the reply carries it, so every reply answers the very state it replies to. The safety rules do not change
+monitoring message becomes a control state (the robot state without the session report, which the published
+state adds after the reply), ``reply_path.answer`` turns it into the controller's command, and the reply carries
+it, so every reply answers the very state it replies to. The safety rules do not change
 (start guard, stale timeout, holds, ramp, clamp): the command just arrives with no age. ``robot/command`` from
 the bus is then not taken (one controller). Composed, the bus never blocks (the composed layout's zenoh side is
 an outbox), so after the reply the socket thread itself publishes the state, which runs the other cores

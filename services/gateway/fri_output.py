@@ -76,6 +76,7 @@ class ReplyAndState:
         q_send: list[float] | None = None
         tau: list[float] | None = None
         wrench = False
+        mirrored_pose = False
         mode = r.command_mode
         if r.session == wire.COMMANDING_ACTIVE:
             if mode == CMD_TORQUE:
@@ -96,6 +97,7 @@ class ReplyAndState:
                     q_send = r.ipo_q if r.ipo_q is not None else self._q_sent
                 elif mode == CMD_CARTESIAN_POSE and msg.ipo_data.HasField("cartesian_pose"):
                     reply.command_data.cartesian_pose.CopyFrom(msg.ipo_data.cartesian_pose)
+                    mirrored_pose = True
                     if msg.ipo_data.HasField("redundancy"):
                         reply.command_data.redundancy.CopyFrom(msg.ipo_data.redundancy)
         else:
@@ -107,21 +109,26 @@ class ReplyAndState:
                 wrench = mode == CMD_WRENCH
                 if mode == CMD_CARTESIAN_POSE and msg.ipo_data.HasField("cartesian_pose"):
                     reply.command_data.cartesian_pose.CopyFrom(msg.ipo_data.cartesian_pose)
+                    mirrored_pose = True
                     if msg.ipo_data.HasField("redundancy"):
                         reply.command_data.redundancy.CopyFrom(msg.ipo_data.redundancy)
             elif self.features.commanded_joint_position and r.q_commanded is not None:
                 q_send = r.q_commanded  # 1.x: what KUKA's client sends while monitoring
-        if q_send is not None:
-            reply.command_data.joint_position.value.extend(q_send)
-        if tau is not None:
-            reply.command_data.joint_torque.value.extend(tau)
-        if wrench:
-            reply.command_data.wrench_feed_forward.element.extend([0.0] * 6)
-        try:
-            data = wire.encode_command(reply, self.features)
-        except wire.FriWireError as exc:
-            self._emit("error", "fri_reply_refused", f"reply not sent: {exc}", now_ns=now_ns)
-            return None
+        data = None
+        if not (wrench or mirrored_pose):  # the usual reply: written directly, without the protobuf objects
+            data = wire.encode_joint_command(self._client_counter, r.counter, q_send, tau, self.features)
+        if data is None:
+            if q_send is not None:
+                reply.command_data.joint_position.value.extend(q_send)
+            if tau is not None:
+                reply.command_data.joint_torque.value.extend(tau)
+            if wrench:
+                reply.command_data.wrench_feed_forward.element.extend([0.0] * 6)
+            try:
+                data = wire.encode_command(reply, self.features)
+            except wire.FriWireError as exc:
+                self._emit("error", "fri_reply_refused", f"reply not sent: {exc}", now_ns=now_ns)
+                return None
         if r.session >= wire.COMMANDING_WAIT and q_send is not None:
             self._q_sent, self._q_sent_seq = q_send, self.seq
         self._tau_sent = tau if tau is not None else [0.0] * wire.N_JOINTS
