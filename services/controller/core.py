@@ -64,6 +64,13 @@ class StepResult:
     events: list[Event] = field(default_factory=list)
 
 
+# The compiled step's output and state vectors, as slices made once (each ``slice(*range)`` costs a call per step).
+_OUT_TAU, _OUT_BARRIER = slice(*sk.OUT_TAU), slice(*sk.OUT_BARRIER)
+_OUT_ERROR, _OUT_ERROR_TRUE, _OUT_DAMPING = slice(*kernel.OUT_ERROR), slice(*kernel.OUT_ERROR_TRUE), slice(*kernel.OUT_DAMPING)
+_S_REFERENCE = slice(sk.S_REF_POSITION[0], sk.S_REF_QUAT[1])
+_S_STIFFNESS, _S_WRENCH = slice(*sk.S_STIFFNESS), slice(*sk.S_WRENCH)
+
+
 def _vec(x: list[float]) -> np.ndarray:
     return np.asarray(x, dtype=float)
 
@@ -395,11 +402,9 @@ class ImpedanceController:
                                        self.joint_limits.joints_at_limit(q, self._barrier_gains),
                                        self._out[slice(*sk.OUT_TAU)], self.guard.torque_limit_nm)
         return self._finish(
-            state, events, tau=out[slice(*sk.OUT_TAU)], pose_error=out[slice(*kernel.OUT_ERROR)],
-            reference=st[sk.S_REF_POSITION[0]:sk.S_REF_QUAT[1]], stiffness=st[slice(*sk.S_STIFFNESS)],
-            damping=out[slice(*kernel.OUT_DAMPING)], stiffness_ns=st[sk.S_KN], wrench_base=st[slice(*sk.S_WRENCH)],
-            error_true=out[slice(*kernel.OUT_ERROR_TRUE)],
-            barrier=out[slice(*sk.OUT_BARRIER)] if flags & sk.F_BARRIER else None,
+            state, events, tau=out[_OUT_TAU], pose_error=out[_OUT_ERROR], reference=st[_S_REFERENCE],
+            stiffness=st[_S_STIFFNESS], damping=out[_OUT_DAMPING], stiffness_ns=st[sk.S_KN], wrench_base=st[_S_WRENCH],
+            error_true=out[_OUT_ERROR_TRUE], barrier=out[_OUT_BARRIER] if flags & sk.F_BARRIER else None,
             rate_limited=bool(flags & sk.F_RATE_LIMITED), torque_limited=bool(flags & sk.F_TORQUE_LIMITED),
             non_finite=bool(flags & sk.F_NON_FINITE), causes=causes)
 
@@ -487,7 +492,7 @@ class ImpedanceController:
             torque_limited=torque_limited,
             tick_compute_us=0.0,
             pose_error_true=error_true,
-            error_clamped=any(kind == "error_clamp" for kind, _ in causes),
+            error_clamped=bool(causes) and any(kind == "error_clamp" for kind, _ in causes),
             tau_joint_limit_nm=barrier,
             saturated=self.saturation.saturated,
             seq=state.seq,
