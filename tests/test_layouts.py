@@ -564,3 +564,69 @@ def test_under_sched_fifo_the_spin_is_capped_and_the_bridged_bus_threads_run_one
             assert {os.sched_getparam(t.native_id).sched_priority for t in bridged._threads} == {19}
     finally:
         bridged.close()
+
+
+def test_the_composed_reply_path_hands_the_controller_a_control_state_that_the_published_state_completes():
+    """Before each reply the controller gets the control state: the message's robot state as the reply finds it,
+    without the session report (``fri`` None). After the reply the published state is that state completed with
+    what the reply decided (torque sent, hold, command counts) and ``fri``; every other field is the same. The
+    controller ignores ``fri``: a second controller fed the published states, with the reply's fields as the
+    control state had them, gives the very command bytes each reply was computed from."""
+
+    import msgspec
+
+    from common.codec import encode
+    from common.config import StackConfig
+    from common.robot_model import load_pinocchio
+    from services.composed import Composition
+    from services.controller.core import ImpedanceController
+    from services.fri_mock.core import MockController
+    from services.gateway.fri_core import FriGatewayCore
+    from tests.test_fri_processes import free_udp_port
+
+    config = msgspec.convert({"gateway": {"backend": "fri", "mode": "realtime"},
+                              "fri": {"bind_address": "127.0.0.1", "port": free_udp_port()},
+                              "fri_mock": {"send_period_ms": 1}}, StackConfig)
+    mock, recorder = MockController(config), FriGatewayCore(config.fri)
+    messages, t = [], 0
+    while len(messages) < 600:  # a session up to commanding (answered by a bare core), then 600 messages
+        data = mock.tick(t)
+        mock.mark_sent(t)
+        reply = recorder.on_datagram(data, t)
+        if reply is not None:
+            mock.on_datagram(reply, t + 100_000)
+        if mock.session == 4:
+            messages.append(data)
+        t += mock.period_ns
+    bus = LocalBus()
+    composition = Composition(bus, config)
+    node, core = composition.gateway, composition.gateway.core
+    commands: list[bytes] = []
+    bus.subscribe(node.keys.command, lambda k, p: commands.append(p))
+    shadow = ImpedanceController(load_pinocchio(config.tool), config.controller)
+    reply_fields = ("tau_commanded_nm", "holding", "cycles_fresh", "cycles_late", "cycles_missed", "fri")
+    checked = applying = 0
+    try:
+        for i, data in enumerate(messages):
+            assert core.take_datagram(data, i * 1_000_000, 0)
+            control = core.control_state()
+            assert control.fri is None and core.control_state() is control  # built once per message
+            command = node.reply_path.answer(control)
+            core.submit_command(command, node.keys.command)
+            assert core.reply(i * 1_000_000) is not None
+            published = core.state()
+            node._publish(published, core.drain_events())
+            node._release()
+            assert published.fri is not None and published.seq == control.seq
+            for field in RobotState.__struct_fields__:
+                if field not in reply_fields:
+                    assert getattr(published, field) == getattr(control, field), field
+            assert published.tau_commanded_nm == core._tau_sent and published.holding == core.holding
+            as_given = msgspec.structs.replace(published, **{f: getattr(control, f) for f in reply_fields[:-1]})
+            assert encode(shadow.step(as_given).command) == commands[-1] == encode(command)
+            checked += 1
+            applying += not published.holding
+    finally:
+        node.sock.close()
+        bus.close()
+    assert checked == 600 and applying > 300  # past the start guard (0.25 s), the torques applied
