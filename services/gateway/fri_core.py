@@ -101,9 +101,9 @@ class FriGatewayCore(SessionTracking, CommandShaping, ReplyAndState):
         self._silent = False
         self._last_rx_ns: int | None = None
         self._throttle: dict[str, tuple[int, int]] = {}
-        self._reported: dict[str, int | str] = {}
         self._reported_values: tuple = ()
-        """What ``_bookkeep`` last compared, at once: events are looked for only when it changes."""
+        """What the robot last reported (session, quality, safety, modes, drive), as ``_bookkeep`` compares it: an
+        event for each value that changes; empty before the first message."""
         self._book_pending = False
         self.events: list[Event] = []
         self._control_state: RobotState | None = None

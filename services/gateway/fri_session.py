@@ -73,10 +73,8 @@ def _drive_summary(drives) -> str:
 def _joints(vector: pb.JointVector, field: str) -> list[float]:
     """The 7 finite values of a joint vector (fast path; the detailed reason comes from ``wire.joint_values``)."""
     values = vector.value[:]  # one C call (list() iterates the container in Python's protocol: 3x the cost)
-    if len(values) == N_JOINTS:
-        total = sum(values)
-        if total - total == 0.0:  # NaN and inf (also a sum overflowing to inf) fail this
-            return values
+    if len(values) == N_JOINTS and wire.all_finite(values):
+        return values
     return wire.joint_values(vector, field)
 
 
@@ -192,20 +190,19 @@ class SessionTracking:
         reported = (r.session, r.quality, r.safety, r.operation_mode, r.control_mode, r.command_mode, r.drive)
         if reported == self._reported_values:
             return  # nothing the robot reports changed: no event (the common case, every message)
+        previous = self._reported_values or (-1,) * len(reported)  # -1: not reported yet
         self._reported_values = reported
         commanding = r.session >= COMMANDING_WAIT
-        for label, value, names, level in (
-            ("session state", r.session, wire.SESSION_STATES, "info"),
-            ("connection quality", r.quality, wire.QUALITIES, "warning" if r.quality < wire.GOOD and commanding else "info"),
-            ("safety state", r.safety, wire.SAFETY_STATES, "error" if r.safety != SAFETY_NORMAL else "info"),
-            ("operation mode", r.operation_mode, wire.OPERATION_MODES, "info"),
-            ("control mode", r.control_mode, wire.CONTROL_MODES, "info"),
-            ("client command mode", r.command_mode, wire.COMMAND_MODES, "info"),
-            ("drive state", r.drive, None, "warning" if r.drive and r.drive != "ACTIVE" else "info"),
-        ):
-            old = self._reported.get(label, -1)
+        for (label, names, level), old, value in zip((
+            ("session state", wire.SESSION_STATES, "info"),
+            ("connection quality", wire.QUALITIES, "warning" if r.quality < wire.GOOD and commanding else "info"),
+            ("safety state", wire.SAFETY_STATES, "error" if r.safety != SAFETY_NORMAL else "info"),
+            ("operation mode", wire.OPERATION_MODES, "info"),
+            ("control mode", wire.CONTROL_MODES, "info"),
+            ("client command mode", wire.COMMAND_MODES, "info"),
+            ("drive state", None, "warning" if r.drive and r.drive != "ACTIVE" else "info"),
+        ), previous, reported, strict=True):
             if old != value:
-                self._reported[label] = value
                 self._emit(level, "fri_state", f"{label}: {_fmt(old, names)} -> {_fmt(value, names)}")
 
     def _on_session_change(self, old: int | None, new: int) -> None:
