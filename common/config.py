@@ -167,7 +167,7 @@ class FriConfig(Section, kw_only=True):
     """Read the socket in a loop from this long before the next monitoring message is due (the last one's arrival
     plus the send period) until it comes, at most this long past its due time, instead of blocking: an idle vCPU
     wakes 100-300 us late on a VM, and the reply would wait for it. Costs up to twice this much CPU per period;
-    0: block at once. Under ``thread_priority`` it is capped to a quarter of the send period: a real-time thread that
+    0: block at once. Under ``thread_priority`` it is capped to a quarter of ``default_send_period_ms``: a real-time thread that
     spins through most of each period exhausts the kernel's real-time budget and is stopped for up to 50 ms a
     second."""
     thread_priority: Annotated[int, Meta(ge=0, le=99)] = 0

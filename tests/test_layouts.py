@@ -510,7 +510,7 @@ def test_fri_spin_reads_from_shortly_before_the_next_message_is_due_and_blocks_a
 def test_under_sched_fifo_the_spin_is_capped_and_the_bridged_bus_threads_run_one_level_below():
     """A SCHED_FIFO thread that spins through most of each period exhausts the kernel's real-time budget (95 % of
     every second by default) and is then stopped for the rest of the second: under ``thread_priority`` the spin is
-    capped to a quarter of the send period, said in the ``fri_priority`` event. The composed robot process runs its
+    capped to a quarter of the default send period, said in the ``fri_priority`` event. The composed robot process runs its
     bus threads under SCHED_FIFO one level below, so the normal scheduler never parks one holding the interpreter.
     Where the kernel refuses SCHED_FIFO, nothing is capped and the event says why."""
     import os

@@ -193,10 +193,12 @@ class FriGatewayNode:
                 return got, dropped
 
     def _run_under_fifo(self) -> None:
-        """SCHED_FIFO for this thread (``[fri] thread_priority``), with the spin capped to a quarter of the send
-        period: the kernel lets real-time threads use only ``sched_rt_runtime_us`` of every ``sched_rt_period_us``
-        (95 % by default) and then stops them for the rest of that second. A thread that spins through most of each
-        period reaches that budget and stands still for up to 50 ms every second, which ends any FRI session."""
+        """SCHED_FIFO for this thread (``[fri] thread_priority``), with the spin capped to a quarter of the default
+        send period (``[fri] default_send_period_ms``; the robot's own period is not known before its first message,
+        and a longer one only leaves more room): the kernel lets real-time threads use only ``sched_rt_runtime_us``
+        of every ``sched_rt_period_us`` (95 % by default) and then stops them for the rest of that second. A thread
+        that spins through most of each period reaches that budget and stands still for up to 50 ms every second,
+        which ends any FRI session."""
         priority = self.cfg.thread_priority
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
@@ -207,7 +209,8 @@ class FriGatewayNode:
         text = f"UDP thread runs under SCHED_FIFO {priority}"
         cap_ns = int(fifo_spin_cap_s(self.cfg.default_send_period_ms * 1e-3) * 1e9)
         if self._spin_ns > cap_ns:
-            text += (f"; spin_us {self.cfg.spin_us:g} capped to {cap_ns / 1000:g} us (a quarter of the send period), "
+            text += (f"; spin_us {self.cfg.spin_us:g} capped to {cap_ns / 1000:g} us (a quarter of "
+                     f"default_send_period_ms {self.cfg.default_send_period_ms} ms), "
                      "so that spinning never exhausts the kernel's real-time budget")
             self._spin_ns = cap_ns
         self.events.emit("info", "fri_priority", text)
