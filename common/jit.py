@@ -17,6 +17,7 @@ from pathlib import Path
 #: Every module that compiles a kernel with ``jit``, relative to the repository root (tests/test_fast_law.py
 #: checks that no module is missing), and this one.
 KERNEL_SOURCES = (
+    "common/chain_dynamics.py",
     "common/jit.py",
     "common/rotation_kernel.py",
     "services/controller/kernel.py",

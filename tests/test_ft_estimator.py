@@ -732,7 +732,12 @@ FAST_CASES = {
 @pytest.mark.parametrize("case", list(FAST_CASES))
 def test_the_compiled_step_equals_the_reference_step(case, near_singular):
     """``FtEstimator`` with its compiled step against its readable one, on the same states and inputs (a bias
-    window, a gap, a cleared bias): every number of every estimate to 1e-12 of its scale, every flag the same."""
+    window, a gap, a cleared bias): every number of every estimate to 1e-12 of its scale, every flag the same.
+
+    The one exception is the condition number near a singularity. The compiled step computes its own Jacobian,
+    which differs from Pinocchio's by rounding (about 1e-14 of its norm, tests/test_chain_dynamics.py). By Weyl's
+    bound, that moves sigma_min by up to the same absolute amount, so the condition number moves by up to
+    1e-14 of itself times itself. That is the allowance here: at a condition of 1e7, 1e-7 relative."""
     from services.ft_estimator import kernel
 
     assert kernel.COMPILED
@@ -756,7 +761,8 @@ def test_the_compiled_step_equals_the_reference_step(case, near_singular):
                 np.testing.assert_allclose(va, vb, rtol=0, atol=1e-12 * scale, err_msg=f"{name} at seq {state.seq}")
                 compared += len(va)
             elif isinstance(va, float):
-                assert va == pytest.approx(vb, rel=1e-12, abs=1e-12), f"{name} at seq {state.seq}"
+                rel = max(1e-12, 1e-14 * vb) if name == "condition_number" else 1e-12
+                assert va == pytest.approx(vb, rel=rel, abs=1e-12), f"{name} at seq {state.seq}"
                 compared += 1
             else:
                 assert va == vb, f"{name} at seq {state.seq}"
@@ -775,7 +781,7 @@ def test_asking_for_the_compiled_step_without_numba_is_an_error(monkeypatch):
     from services.ft_estimator import core, kernel
 
     monkeypatch.setattr(kernel, "COMPILED", False)
-    with pytest.raises(RuntimeError, match="needs numba"):
+    with pytest.raises(RuntimeError, match="numba is not installed"):
         core.FtEstimator(PIN, fast=True)
     assert not core.FtEstimator(PIN).fast  # the default falls back to the reference, and says so by ``fast``
 

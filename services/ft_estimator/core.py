@@ -24,6 +24,7 @@ import msgspec
 import numpy as np
 import pinocchio as pin
 
+from common import chain_dynamics
 from common.bounds import FT_BOUNDS, OutOfBounds, saturate
 from common.codec import InvalidMessage, check_finite
 from common.config import FtParams
@@ -96,14 +97,27 @@ class FtEstimator:
     """``submit`` bias resets, ``step`` on every robot state, in order."""
 
     def __init__(self, pin_model, params: FtParams | None = None, fast: bool | None = None) -> None:
-        """``fast``: the compiled step (``kernel.estimate``; the default where numba is installed) or the readable
-        reference (``False``); asking for the compiled step without numba is an error, never a silent fallback."""
-        if fast and not kernel.COMPILED:
-            raise RuntimeError("the compiled FT estimator step needs numba, which is not installed")
-        self.fast = kernel.COMPILED if fast is None else fast
+        """``fast``: the compiled step (``kernel.estimate``, with its own rigid-body terms; the default where numba
+        is installed and the model is a chain it handles) or the readable reference on Pinocchio (``False``); asking
+        for the compiled step where it cannot run is an error naming why, never a silent fallback."""
         self.model = pin_model
         self.data = pin_model.createData()
         self.frame_id = pin_model.getFrameId(TCP_SITE)
+        self._chain, self.fast_unavailable = None, ""
+        if not kernel.COMPILED:
+            self.fast_unavailable = "numba is not installed"
+        else:
+            try:
+                self._chain = chain_dynamics.chain_array(pin_model, self.frame_id)
+            except chain_dynamics.UnsupportedChain as exc:
+                self.fast_unavailable = str(exc)
+        if fast and self.fast_unavailable:
+            raise RuntimeError(f"the compiled FT estimator step cannot run: {self.fast_unavailable}")
+        self.fast = not self.fast_unavailable if fast is None else fast
+        if self._chain is not None:
+            self._kin = chain_dynamics.kin_array(self._chain)
+        self._x = np.zeros(1 + 4 * pin_model.nv)  # the compiled step's inputs: dt, dq, tau measured and external, q
+        self._tcp = np.eye(4)
         self._lower = np.tril_indices(pin_model.nv, -1)
         self.params = params or FtParams()
         p = self.params
@@ -260,20 +274,20 @@ class FtEstimator:
                          mapped.damping, mapped.tau_residual_nm, non_finite)
 
     def _estimate_fast(self, state: RobotState, dt: float, events: list[Event]) -> _Estimate:
-        """The same step as ``_estimate_reference`` by one compiled kernel (tests hold the two together)."""
-        # One array for the kernel's inputs, with q after them: q and dq for Pinocchio are views into it.
-        x = np.array((dt, *state.dq_rad_s, *state.tau_measured_nm, *state.tau_external_nm, *state.q_rad), dtype=float)
-        n = self.model.nv
-        M, C, g, J, oMf = self._dynamics(x[1 + 3 * n:], x[1:1 + n])
-        R_base_tool = oMf.homogeneous  # the kernel reads its 3x3 block: no copy of the rotation on its own
+        """The same step as ``_estimate_reference`` by one compiled kernel, the rigid-body terms included (tests hold
+        the two together)."""
+        x = self._x
+        x[0] = dt
+        x[1:] = state.dq_rad_s + state.tau_measured_nm + state.tau_external_nm + state.q_rad  # one copy: 1 us, not 3
+        R_base_tool = self._tcp  # the kernel writes the TCP's placement; its 3x3 block is the rotation
         out, work, params = self._out, self._work, self._kernel_params
         zeroing = self._zero is not None
-        kernel.estimate(M, C, g, J, R_base_tool, x, params, work, out, not zeroing)
+        kernel.estimate(self._chain, self._kin, R_base_tool, x, params, work, out, not zeroing)
         if zeroing:  # the window sums the raw wrench before the output filter takes the (maybe new) bias off
             self._zero_step(out[:6].copy(), state, events)
             kernel.condition_output(R_base_tool, x, params, work, out)
         v = out.tolist()
-        o = kernel.O_TAU_EXT
+        n, o = self.model.nv, kernel.O_TAU_EXT
         tail = v[o + 2 * n:]
         return _Estimate(v[0:6], v[6:12], v[12:18], v[o:o + n], v[o + n:o + 2 * n] if self._observer_runs else None,
                          tail[0], tail[1], tail[2], tail[3], tail[4] != 0.0)

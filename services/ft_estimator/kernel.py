@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 
+from common import chain_dynamics
 from common.jit import COMPILED, jit
 
 __all__ = ["COMPILED", "OUT_SIZE", "damped_wrench"]
@@ -27,14 +28,21 @@ OUT_SIZE = 10
 
 
 @jit
-def damped_wrench(J, tau, sigma_start, damping_max, out):
-    """The wrench at the TCP that best explains ``tau`` (see the module docstring), into ``out``."""
+def damped_wrench(J, tau, sigma_start, damping_max, out, W):
+    """The wrench at the TCP that best explains ``tau`` (see the module docstring), into ``out``.
+
+    ``W`` (6 x 6, orthogonal) is where the rotations start, and holds them on return, orthonormalised again: the
+    identity, or the last step's ``W``, which for a Jacobian that moved a little is nearly right already, so
+    fewer sweeps are needed. Either way the sweeps run until the columns are orthogonal, so the result is the same
+    to rounding."""
     n = J.shape[1]
     Q = np.empty((n, 6))
     for i in range(6):
         for k in range(n):
-            Q[k, i] = J[i, k]
-    W = np.eye(6)
+            acc = 0.0
+            for j in range(6):
+                acc += J[j, k] * W[j, i]
+            Q[k, i] = acc
     for _sweep in range(60):
         rotated = False
         for p in range(5):
@@ -100,20 +108,41 @@ def damped_wrench(J, tau, sigma_start, damping_max, out):
     out[7] = sigma_max
     out[8] = lam
     out[9] = math.sqrt(residual)
+    _orthonormalise_columns(W)
+
+
+@jit
+def _orthonormalise_columns(W):
+    """Modified Gram-Schmidt on ``W``'s columns in place: the rounding of many steps' rotations never builds up."""
+    m = W.shape[1]
+    for i in range(m):
+        for j in range(i):
+            dot = 0.0
+            for k in range(W.shape[0]):
+                dot += W[k, i] * W[k, j]
+            for k in range(W.shape[0]):
+                W[k, i] -= dot * W[k, j]
+        length = 0.0
+        for k in range(W.shape[0]):
+            length += W[k, i] * W[k, i]
+        length = math.sqrt(length)
+        for k in range(W.shape[0]):
+            W[k, i] /= length
 
 
 # -- the whole numeric step as one kernel ----------------------------------------------------------------------
 
-#: ``work`` rows (n = nv columns): the observer's last momentum and beta, its estimate, flags [momentum balance
-#: anchored, filter started], the filter's value (6 used) and the bias (6 used). The readable step's observer
+#: ``work`` rows (n = nv columns, at least 6): the observer's last momentum and beta, its estimate, flags [momentum
+#: balance anchored, filter started, rotation kept], the filter's value (6 used), the bias (6 used), and the last
+#: step's SVD rotation (6 x 6, rows W_ROT to W_ROT + 5: where the next one starts). The readable step's observer
 #: holds rows 0-3 as its state and its filter the value and flag, so both steps step one state.
-W_P, W_BETA, W_TAU_OBS, W_FLAGS, W_FILTER, W_BIAS = range(6)
-WORK_ROWS = 6
+W_P, W_BETA, W_TAU_OBS, W_FLAGS, W_FILTER, W_BIAS, W_ROT = range(7)
+WORK_ROWS = W_ROT + 6
 #: ``params``: observer gain K [1/s], sigma_start, damping_max, deadband force [N], deadband torque [N m],
 #: torque from the robot (1) or the observer (0), observer runs (1/0), filter time constants force, torque [s].
 P_GAIN, P_SIGMA_START, P_DAMPING_MAX, P_DB_FORCE, P_DB_TORQUE, P_USE_ROBOT, P_OBSERVER, P_T_FORCE, P_T_TORQUE = range(9)
 PARAMS_SIZE = 9
-#: ``x``: dt [s], then dq, tau_measured and tau_external (robot) with nv entries each (anything after is not read).
+#: ``x``: dt [s], then dq, tau_measured, tau_external (robot) and q with nv entries each.
 #: ``R`` (R_base_tool) is read as its top-left 3x3 block, so a 4x4 placement serves as it is.
 #: ``out`` (nv = 7): raw wrench, wrench (filtered, base axes), wrench (tool axes), tau_ext, tau_observer,
 #: sigma_min, sigma_max, lambda, residual norm, non-finite flag.
@@ -163,26 +192,29 @@ def condition_output(R, x, params, work, out):
 
 
 @jit
-def estimate(M, C, g, J, R, x, params, work, out, condition):
-    """One estimation step (``core.FtEstimator.step``'s numeric part) into ``out``; ``condition`` runs
-    ``condition_output`` too (the caller runs it later when a bias window needs the raw wrench first)."""
-    n = J.shape[1]
+def estimate(chain, kin, tcp, x, params, work, out, condition):
+    """One estimation step (``core.FtEstimator.step``'s numeric part) into ``out``, the rigid-body terms included
+    (``common.chain_dynamics`` on ``chain``; ``kin`` its work array); the TCP's placement goes to ``tcp`` (4 x 4).
+    ``condition`` runs ``condition_output`` too (the caller runs it later when a bias window needs the raw wrench
+    first)."""
+    n = chain.shape[0] - 1
     dt = x[0]
     dq = x[1:1 + n]
     tau_measured = x[1 + n:1 + 2 * n]
     tau_robot = x[1 + 2 * n:1 + 3 * n]
+    chain_dynamics.kinematics(chain, x[1 + 3 * n:1 + 4 * n], kin)
+    chain_dynamics.tcp_placement(kin, tcp)
+    J = np.empty((6, n))
+    chain_dynamics.tcp_jacobian(chain, kin, J)
     if params[P_OBSERVER] != 0.0:
-        # p = M dq (M: upper triangle filled) and beta = g - C^T dq at this state.
+        # p = M dq and beta = g - C^T dq at this state.
         momentum = np.empty(n)
         beta = np.empty(n)
+        g = np.empty(n)
+        chain_dynamics.momentum_terms(chain, kin, dq, momentum, beta)
+        chain_dynamics.gravity(chain, kin, g)
         for i in range(n):
-            acc = 0.0
-            cdq = 0.0
-            for k in range(n):
-                acc += (M[i, k] if k >= i else M[k, i]) * dq[k]
-                cdq += C[k, i] * dq[k]
-            momentum[i] = acc
-            beta[i] = g[i] - cdq
+            beta[i] = g[i] - beta[i]
         if work[W_FLAGS, 0] != 0.0 and dt > 0.0:
             blend = -math.expm1(-params[P_GAIN] * dt)
             for i in range(n):
@@ -194,7 +226,13 @@ def estimate(M, C, g, J, R, x, params, work, out, condition):
         work[W_FLAGS, 0] = 1.0
     tau_ext = tau_robot if params[P_USE_ROBOT] != 0.0 else work[W_TAU_OBS]
     mapped = np.empty(OUT_SIZE)
-    damped_wrench(J, tau_ext, params[P_SIGMA_START], params[P_DAMPING_MAX], mapped)
+    W = work[W_ROT:W_ROT + 6, :6]
+    if work[W_FLAGS, 2] == 0.0:  # a fresh (or reset) estimator starts from the identity
+        W[:, :] = 0.0
+        for i in range(6):
+            W[i, i] = 1.0
+        work[W_FLAGS, 2] = 1.0
+    damped_wrench(J, tau_ext, params[P_SIGMA_START], params[P_DAMPING_MAX], mapped, W)
     finite = True
     for i in range(6):
         if not math.isfinite(mapped[i]):
@@ -215,5 +253,6 @@ def estimate(M, C, g, J, R, x, params, work, out, condition):
         work[W_FLAGS, 0] = 0.0
         work[W_FILTER, :] = 0.0
         work[W_FLAGS, 1] = 0.0
+        work[W_FLAGS, 2] = 0.0  # and the rotation, which the non-finite input has spoilt
     if condition:
-        condition_output(R, x, params, work, out)
+        condition_output(tcp, x, params, work, out)

@@ -71,7 +71,7 @@ def wrench_from_torques_fast(J: np.ndarray, tau_nm: np.ndarray, sigma_start: flo
     if not kernel.COMPILED:
         return wrench_from_torques(J, tau_nm, sigma_start, damping_max)
     out = np.empty(kernel.OUT_SIZE)
-    kernel.damped_wrench(J, tau_nm, sigma_start, damping_max, out)
+    kernel.damped_wrench(J, tau_nm, sigma_start, damping_max, out, np.eye(6))
     sigma_min, sigma_max, lam, residual = out[6:].tolist()
     condition = CONDITION_CAP if sigma_min * CONDITION_CAP <= sigma_max else sigma_max / sigma_min
     return Mapped(out[:6], condition, sigma_min, sigma_max, lam, residual)
