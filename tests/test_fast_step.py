@@ -2,8 +2,10 @@
 
 ``ImpedanceController(fast=True)`` runs filters, law, barrier, brake and guard as one compiled call
 (``services/controller/step_kernel.py``); ``fast=False`` runs them one object at a time. Both evaluate the same
-floating-point operations in the same order, so the bound asked of them (1e-12 of scale) is far above what they
-show (0 here), and the test shows that bound failing for a controller whose filter is 1 ms slower.
+floating-point operations in the same order, apart from the model terms: the compiled step computes its own
+(``common/chain_dynamics.py``), which differ from Pinocchio's by rounding. So the bound asked of them (1e-12 of
+scale) is above what they show (1e-15 to 4e-14 here), and the test shows that bound failing for a controller whose
+filter is 1 ms slower.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import msgspec
 import numpy as np
 import pytest
 
+from common import chain_dynamics
 from common.config import WORKING_POSE_RAD, ControllerParams
 from common.messages import ControllerConfig, ControllerStatus, Pose, PoseReference, RobotState, WrenchCommand
 from common.robot_model import POSITION_LIMIT_RAD, VELOCITY_LIMIT_RAD_S, load_pinocchio
@@ -182,19 +185,31 @@ def test_compiled_step_in_closed_loop_with_the_simulated_arm():
     assert len(step_kernel.control_step.signatures) == 1, step_kernel.control_step.signatures
 
 
-def test_a_compiled_step_that_differs_is_refused(monkeypatch):
-    real = step_kernel.control_step
+@pytest.mark.parametrize("name", ["control_step_chain", "control_step"])
+def test_a_compiled_step_that_differs_is_refused(monkeypatch, name):
+    """Either compiled step: with its own model terms (the arm), or with Pinocchio's for a model the chain kernels
+    refuse."""
+    if name == "control_step":
+        def refuse(model, frame_id):
+            raise chain_dynamics.UnsupportedChain("joint 'joint1' is a JointModelPX")
+
+        monkeypatch.setattr(chain_dynamics, "chain_array", refuse)
+    controller = ImpedanceController(MODEL)
+    assert controller.terms_source == ("chain_dynamics" if name == "control_step_chain" else
+                                       "pinocchio (joint 'joint1' is a JointModelPX)")
+    real = getattr(step_kernel, name)
 
     def off_by_a_little(*args):
         flags = real(*args)
         args[-1][step_kernel.OUT_TAU[0]] += 1e-6  # one joint's torque, 1 uN m off
         return flags
 
-    monkeypatch.setattr(step_kernel, "control_step", off_by_a_little)
+    monkeypatch.setattr(step_kernel, name, off_by_a_little)
     with pytest.raises(StepMismatch, match="differs from the readable one"):
         ImpedanceController(MODEL)
-    monkeypatch.setattr(step_kernel, "control_step", real)
-    assert check_fast_step(MODEL, ControllerParams()) == 0.0
+    monkeypatch.setattr(step_kernel, name, real)
+    # Pinocchio's terms give the readable step's numbers exactly; the chain kernels' own, to rounding.
+    assert check_fast_step(MODEL, ControllerParams()) <= (1e-12 if name == "control_step_chain" else 0.0)
 
 
 def test_without_numba_the_readable_step_runs_and_the_compiled_one_cannot_be_asked_for(monkeypatch):

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import msgspec
 import numpy as np
 
+from common import chain_dynamics
 from common.bounds import (
     WORKSPACE_CENTRE_BASE_M,
     WORKSPACE_RADIUS_M,
@@ -150,6 +151,15 @@ class ImpedanceController:
             raise RuntimeError("the compiled controller step needs numba, which is not installed")
         self.law = FastImpedanceLaw(pin_model, self_check=self_check)
         self.fast = sk.COMPILED and self.law.compiled if fast is None else fast
+        # The compiled step's model terms: its own (one call per step) where the model is a chain they handle, else
+        # Pinocchio's, handed in (``terms_source`` says which; check_fast_step holds either to the readable step).
+        try:
+            self._chain = chain_dynamics.chain_array(pin_model, self.law.frame_id)
+            self._kin = chain_dynamics.kin_array(self._chain)
+            self.terms_source = "chain_dynamics"
+        except chain_dynamics.UnsupportedChain as exc:
+            self._chain = None
+            self.terms_source = f"pinocchio ({exc})"
         self.params = params or ControllerParams()
         # Every value the step carries from one state to the next, in one array (layout: step_kernel.S_*): the
         # filter objects and the guard below keep views into it.
@@ -184,7 +194,7 @@ class ImpedanceController:
         self.saturation = SaturationWatch(SOURCE)
         self._retarget()
         if self.fast:
-            sk.warm_up()
+            sk.warm_up(self._chain)
             if self_check:
                 check_fast_step(pin_model, self.params)
 
@@ -386,13 +396,16 @@ class ImpedanceController:
             t[sk.T_APPLIED[0]:sk.T_APPLIED[1]] = state.tau_commanded_nm
         if self._wrench.frame == "tool":
             t[sk.T_WRENCH[0]:sk.T_WRENCH[1]] = wrench_target
-        J, Minv, coriolis_nm, g, oMf = self.law.model_terms(q, dq, self._need_minv, options & sk.O_CORIOLIS,
-                                                            options & sk.O_GRAVITY)
         s = self._step_params
         s[sk.P_DT] = dt
         s[sk.P_GUARD_STEP] = p.torque_rate_limit_nm_s * max(rate_dt, 0.0)
-        flags = sk.control_step(J, Minv, coriolis_nm, g, oMf.homogeneous, q, dq, self._state, t, s, self._limits, options,
-                                self._out)
+        if self._chain is not None:
+            flags = sk.control_step_chain(self._chain, self._kin, q, dq, self._state, t, s, self._limits, options, self._out)
+        else:
+            J, Minv, coriolis_nm, g, oMf = self.law.model_terms(q, dq, self._need_minv, options & sk.O_CORIOLIS,
+                                                                options & sk.O_GRAVITY)
+            flags = sk.control_step(J, Minv, coriolis_nm, g, oMf.homogeneous, q, dq, self._state, t, s, self._limits,
+                                    options, self._out)
         out, st = self._out.tolist(), self._state.tolist()
         causes = []
         if flags & sk.F_MAYBE_SATURATED:

@@ -6,8 +6,10 @@ the brake and ``TorqueGuard.apply``, one call each. Both step the same state, on
 *are* the filters' values and the guard's last torque, so switching path or resetting a filter needs no copy
 (tests/test_fast_step.py holds the two paths equal on every field of every message).
 
-Pinocchio's calls stay outside (``J``, ``M^-1``, ``C dq``, ``g``); the kernel only combines them. The
-layouts below are the contract between this module and the core.
+``control_step`` takes the model terms (``J``, ``M^-1``, ``C dq``, ``g``, the TCP placement) as arguments;
+``control_step_chain`` computes them first with ``common.chain_dynamics`` (held to Pinocchio's at 1e-12,
+tests/test_chain_dynamics.py), so the controller's step is one call from Python. The layouts below are the
+contract between this module and the core.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import math
 
 import numpy as np
 
+from common import chain_dynamics
 from common.jit import COMPILED  # noqa: F401 - re-exported: the core asks this module whether it compiled
 from common.jit import jit as _jit
 from services.controller import kernel
@@ -180,7 +183,31 @@ def control_step(J, Minv, coriolis_nm, g, oMf, q, dq, state, targets, params, li
     return flags
 
 
-def warm_up() -> None:
+@_jit
+def control_step_chain(chain, kin, q, dq, state, targets, params, limits, options, out):
+    """``control_step`` with its model terms computed here from ``chain`` (``common.chain_dynamics.chain_array``;
+    ``kin`` its work array): each only when the options read it, zeros otherwise, as the readable step's."""
+    n = q.shape[0]
+    chain_dynamics.kinematics(chain, q, kin)
+    oMf = np.empty((4, 4))
+    chain_dynamics.tcp_placement(kin, oMf)
+    J = np.empty((6, n))
+    chain_dynamics.tcp_jacobian(chain, kin, J)
+    Minv = np.zeros((n, n))
+    if options & (O_INERTIA | O_DYNAMIC | O_BARRIER | O_BRAKE):
+        M = np.empty((n, n))
+        chain_dynamics.mass_matrix(chain, kin, M)
+        kernel.cholesky_inverse(M, Minv)
+    coriolis_nm = np.zeros(n)
+    if options & O_CORIOLIS:
+        chain_dynamics.coriolis(chain, kin, dq, coriolis_nm)
+    g = np.zeros(n)
+    if options & O_GRAVITY:
+        chain_dynamics.gravity(chain, kin, g)
+    return control_step(J, Minv, coriolis_nm, g, oMf, q, dq, state, targets, params, limits, options, out)
+
+
+def warm_up(chain: np.ndarray | None = None) -> None:
     """Compile (or load from the disk cache) the step now, with the argument types of a real step."""
     n = 7
     J, M = np.zeros((6, n)), np.eye(n)
@@ -192,3 +219,6 @@ def warm_up() -> None:
     limits[L_LOWER] = -1.0
     v = np.zeros(n)
     control_step(J, M, v, v, np.eye(4), v, v, state, targets, np.ones(PARAMS_SIZE), limits, 0, np.empty(OUT_SIZE))
+    if chain is not None:
+        control_step_chain(chain, chain_dynamics.kin_array(chain), v, v, state, targets, np.ones(PARAMS_SIZE), limits, 0,
+                           np.empty(OUT_SIZE))
