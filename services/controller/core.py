@@ -167,6 +167,8 @@ class ImpedanceController:
         self._targets = np.zeros(sk.TARGETS_SIZE)
         self._step_params = np.zeros(sk.PARAMS_SIZE)
         self._out = np.empty(sk.OUT_SIZE)
+        self._q_dq = np.zeros(2 * pin_model.nv)
+        self._q, self._dq = self._q_dq[:pin_model.nv], self._q_dq[pin_model.nv:]
         self.guard = TorqueGuard(TORQUE_LIMIT_NM, self._slice(sk.S_GUARD_LAST))
         self._limits = np.array([-POSITION_LIMIT_RAD, POSITION_LIMIT_RAD, TORQUE_LIMIT_NM, VELOCITY_LIMIT_RAD_S],
                                 dtype=float)
@@ -348,8 +350,9 @@ class ImpedanceController:
                     still_pending.append(message)
             self._pending = still_pending
 
-        q = _vec(state.q_rad)
-        dq = _vec(state.dq_rad_s)
+        # q and dq: views of one buffer, filled by one copy (nothing keeps them past the step).
+        self._q_dq[:] = state.q_rad + state.dq_rad_s
+        q, dq = self._q, self._dq
         if self._last_stamp_ns is None:
             dt = state.sample_time_s
         else:

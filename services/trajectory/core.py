@@ -122,7 +122,8 @@ class TrajectoryGenerator:
         self._last_overlay: tuple[str, str, float] = ("", "", 0.0)
         """The overlay that ended last: its id, how (``OverlayEnd``) and how long it ran [s], in every status."""
         self._terminal: TrajectoryStatus | None = None
-        self._q_measured: np.ndarray | None = None
+        self._q_measured: list[float] | None = None
+        """The last state's joint positions [rad], where a goal's reachability check starts."""
         self._dt = 0.001
         self._seq = -1
         self._count = 0
@@ -232,7 +233,7 @@ class TrajectoryGenerator:
             raise Rejected(str(exc)) from None
         n = self.params.ik_check_points
         poses = [(s.position_m, s.quat_wxyz) for s in (plan.sample(plan.duration_s * (i + 1) / n) for i in range(n))]
-        report = self.reach.check_path(poses, self._q_measured, self.params.singularity_warning_sigma)
+        report = self.reach.check_path(poses, np.asarray(self._q_measured, float), self.params.singularity_warning_sigma)
         if not report.reachable:
             raise Rejected(report.reason)
         warnings.extend(report.warnings)
@@ -264,7 +265,7 @@ class TrajectoryGenerator:
 
     def step(self, state: RobotState) -> StepOutput:
         self._seq, self._dt = state.seq, state.sample_time_s
-        self._q_measured = np.asarray(state.q_rad, float)
+        self._q_measured = state.q_rad
         events: list[Event] = []
         still = []
         for message, goal in self._pending:
@@ -295,8 +296,8 @@ class TrajectoryGenerator:
             if o.state == "off":
                 self._end_overlay("cancelled" if self._overlay.cancelled else "finished", nxt)
                 self._overlay = None
-        header = {"seq": state.seq, "stamp_ns": state.stamp_ns, "source": SOURCE}
-        reference = PoseReference(pose_base=Pose(position.tolist(), base.quat_wxyz.tolist()), twist_base=twist.tolist(), **header)
+        reference = PoseReference(pose_base=Pose(position.tolist(), base.quat_wxyz.tolist()), twist_base=twist.tolist(),
+                                  seq=state.seq, stamp_ns=state.stamp_ns, source=SOURCE)
         status = self._progress(state, base, position, reference, events)
         return StepOutput(reference, status, events)
 
@@ -346,20 +347,23 @@ class TrajectoryGenerator:
     def _progress(self, state: RobotState, base: Sample, target_position: np.ndarray, reference: PoseReference,
                   events: list[Event]) -> TrajectoryStatus:
         a = self._active
-        header = {"seq": state.seq, "stamp_ns": state.stamp_ns, "source": SOURCE}
-        measured_p = np.asarray(state.pose_tool_base.position_m)
-        measured_q = np.asarray(state.pose_tool_base.quat_wxyz)
-        overlay = {"overlay_id": self._overlay_id if self._overlay is not None else "", "overlay_state": self._overlay_state}
-        last = {"last_goal_id": self._last_goal[0], "last_goal_state": self._last_goal[1], **self._last_overlay_fields()}
+        overlay_id = self._overlay_id if self._overlay is not None else ""
+        last_overlay_id, last_overlay_end, last_overlay_duration_s = self._last_overlay
         if a is None:
             return TrajectoryStatus(goal_id="", state="idle", reference_base=reference.pose_base,
-                                    twist_base=reference.twist_base, **overlay, **header, **last)
+                                    twist_base=reference.twist_base, overlay_id=overlay_id,
+                                    overlay_state=self._overlay_state, seq=state.seq, stamp_ns=state.stamp_ns,
+                                    source=SOURCE, last_goal_id=self._last_goal[0], last_goal_state=self._last_goal[1],
+                                    last_overlay_id=last_overlay_id, last_overlay_end=last_overlay_end,
+                                    last_overlay_duration_s=last_overlay_duration_s)
         plan, goal = a.plan, a.goal
         elapsed = (state.seq - a.start_seq) * self._dt
-        offset = target_position - base.position_m  # the overlay's share of the reference
-        # |x| as sqrt(x . x), what np.linalg.norm computes for a vector, without its per-call overhead.
-        d_p = measured_p - (plan.p_goal + offset)
-        err_p, err_r = math.sqrt(float(d_p @ d_p)), rotation_angle_between(measured_q, plan.q_goal)
+        # Measured minus (goal + the overlay's share of the reference), per axis in scalar maths (a step's cost).
+        (mx, my, mz), (gx, gy, gz) = state.pose_tool_base.position_m, plan.p_goal.tolist()
+        (tx, ty, tz), (bx, by, bz) = target_position.tolist(), base.position_m.tolist()
+        dx, dy, dz = mx - (gx + (tx - bx)), my - (gy + (ty - by)), mz - (gz + (tz - bz))
+        err_p = math.sqrt(dx * dx + dy * dy + dz * dz)
+        err_r = rotation_angle_between(state.pose_tool_base.quat_wxyz, plan.q_goal.tolist())
         if elapsed >= plan.duration_s:
             if a.cancelling:
                 self._finish("cancelled", "stopped within the limits")
@@ -382,7 +386,9 @@ class TrajectoryGenerator:
             progress_time=float(min(elapsed / plan.duration_s, 1.0)) if plan.duration_s > 0 else 1.0,
             progress_path=float(min(max(path, 0.0), 1.0)), error_position_m=err_p, error_rotation_rad=err_r,
             reference_base=reference.pose_base, twist_base=reference.twist_base, warnings=goal.warnings,
-            **overlay, **header, **last)
+            overlay_id=overlay_id, overlay_state=self._overlay_state, seq=state.seq, stamp_ns=state.stamp_ns, source=SOURCE,
+            last_goal_id=self._last_goal[0], last_goal_state=self._last_goal[1], last_overlay_id=last_overlay_id,
+            last_overlay_end=last_overlay_end, last_overlay_duration_s=last_overlay_duration_s)
         if a.state in TERMINAL:
             self._last_goal = (goal.goal_id, a.state)
             status.last_goal_id, status.last_goal_state = self._last_goal
