@@ -209,6 +209,30 @@ def record_trajectory(n: int) -> dict:
             "schedule": schedule, "sim_step_ns": sim_ns, "torques": torques, "final_q": sim.state().q_rad}
 
 
+def _chain_terms_call(pin_model, frame_id: int):
+    """The compiled step's model terms (default options: TCP placement and Jacobian, M^-1, C dq) as one compiled
+    call into preallocated buffers, as ``step_kernel.control_step_chain`` computes them before the law."""
+    from common import chain_dynamics
+    from common.jit import jit
+    from services.controller import kernel
+
+    @jit
+    def terms(chain, kin, q, dq, H, J, M, Minv, coriolis):
+        chain_dynamics.kinematics(chain, q, kin)
+        chain_dynamics.tcp_placement(kin, H)
+        chain_dynamics.tcp_jacobian(chain, kin, J)
+        chain_dynamics.mass_matrix(chain, kin, M)
+        kernel.cholesky_inverse(M, Minv)
+        chain_dynamics.coriolis(chain, kin, dq, coriolis)
+
+    chain = chain_dynamics.chain_array(pin_model, frame_id)
+    n = pin_model.nv
+    buffers = (chain_dynamics.kin_array(chain), np.empty((4, 4)), np.empty((6, n)), np.empty((n, n)), np.empty((n, n)),
+               np.empty(n))
+    kin, H, J, M, Minv, coriolis = buffers
+    return lambda q, dq: terms(chain, kin, q, dq, H, J, M, Minv, coriolis)
+
+
 def bench_tick(ticks: int, warm: int) -> dict:
     from common.codec import decode, encode
     from common.messages import JointTorqueCommand, RobotState
@@ -276,16 +300,21 @@ def bench_tick(ticks: int, warm: int) -> dict:
             t0 = clock()
             ctrl.step(states[k])
             readable_ns.append(clock() - t0)
-    # What the compiled step leaves to Pinocchio: its model terms on the recorded states.
+    # The model terms on the recorded states: Pinocchio's (what the readable step's law asks for), and the compiled
+    # step's own (common.chain_dynamics), each as one call from Python would cost them.
     terms_law = FastImpedanceLaw(traj["pin_model"], self_check=False)
-    terms_ns = []
+    chain_terms = _chain_terms_call(traj["pin_model"], terms_law.frame_id)
+    terms_ns, chain_ns = [], []
     with quiet_gc():
         for state in states:
             q, dq = np.asarray(state.q_rad), np.asarray(state.dq_rad_s)
             t0 = clock()
             terms_law.model_terms(q, dq, True, traj["params"].coriolis_compensation,
                                      traj["params"].gravity_compensation)
-            terms_ns.append(clock() - t0)
+            t1 = clock()
+            chain_terms(q, dq)
+            chain_ns.append(clock() - t1)
+            terms_ns.append(t1 - t0)
     ctrl = controller(fast=False)
     outputs = iter([copy.deepcopy(out) for _, _, out in traj["law_calls"]])
     ctrl.law.compute = lambda *a, **k: next(outputs)
@@ -350,6 +379,7 @@ def bench_tick(ticks: int, warm: int) -> dict:
         "core_overhead": stats_us(overhead_ns[cut]),
         "readable_step": stats_us(readable_ns[cut]),
         "model_terms": stats_us(terms_ns[cut]),
+        "model_terms_chain": stats_us(chain_ns[cut]),
         "step_compiled": controller().fast,
         "robot_state_encode": stats_us(enc_state_ns[cut]),
         "robot_state_decode": stats_us(dec_ns[cut]),
@@ -488,8 +518,10 @@ def print_tick(r: dict) -> None:
           "mujoco.mj_step (same model)", fmt_us(mj), ratio(r["sim_robot_step_closed_loop"], mj))
     t.row("  readable step (fast=False, the tests' oracle)", fmt_us(r["readable_step"]), "ImpedanceController.step",
           fmt_us(step), ratio(r["readable_step"], step))
-    t.row("  Pinocchio terms (J, M^-1, C dq: default options)", fmt_us(r["model_terms"]), "ImpedanceController.step",
-          fmt_us(step), share(r["model_terms"], step))
+    t.row("  its model terms (chain_dynamics: J, M^-1, C dq)", fmt_us(r["model_terms_chain"]), "ImpedanceController.step",
+          fmt_us(step), share(r["model_terms_chain"], step))
+    t.row("  the same from Pinocchio (the readable step's)", fmt_us(r["model_terms"]), "its model terms",
+          fmt_us(r["model_terms_chain"]), ratio(r["model_terms"], r["model_terms_chain"]))
     law_name = "FastImpedanceLaw" if r["law_compiled"] else "FastImpedanceLaw (NO numba: reference)"
     t.row(f"  law alone: {law_name}.compute", fmt_us(r["law_compute"]), "readable step", fmt_us(r["readable_step"]),
           share(r["law_compute"], r["readable_step"]))

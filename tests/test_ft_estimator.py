@@ -805,3 +805,31 @@ def test_one_estimator_switching_between_its_steps_mid_session_gives_the_same_es
         assert a.bias_seq == b.bias_seq
     assert worst <= 1e-12
     assert any(steady.bias_tool_base) is False and steady.bias_seq == 251
+
+
+def test_the_svd_rotation_carried_between_steps_stays_orthonormal_and_changes_nothing():
+    """The compiled step starts each SVD from the last step's rotation. Along 5 000 states of a smooth motion its
+    wrench and singular values stay those of the readable step (which starts from the identity every time), and the
+    rotation it keeps stays orthonormal to rounding; a reset starts it from the identity again."""
+    from services.ft_estimator import kernel
+
+    fast, reference = FtEstimator(PIN, fast=True), FtEstimator(PIN, fast=False)
+    pose = Pose([0.5, 0.0, 0.5], [1.0, 0.0, 0.0, 0.0])
+    worst = 0.0
+    for k in range(1, 5001):
+        t = k * 1e-3
+        q = np.array(WORKING_POSE_RAD) + 0.6 * np.sin(0.7 * t + np.arange(7))
+        dq = 0.42 * np.cos(0.7 * t + np.arange(7))
+        state = RobotState(seq=k, stamp_ns=k * 1_000_000, q_rad=q.tolist(), dq_rad_s=dq.tolist(),
+                           tau_measured_nm=(10.0 * np.sin(t + np.arange(7))).tolist(), tau_commanded_nm=[0.0] * 7,
+                           tau_external_nm=[0.0] * 7, pose_flange_base=pose, pose_tool_base=pose)
+        a, b = fast.step(state).wrench, reference.step(state).wrench
+        scale = max(1.0, float(np.max(np.abs(b.wrench_raw_tool_base))))
+        worst = max(worst, float(np.max(np.abs(np.subtract(a.wrench_raw_tool_base, b.wrench_raw_tool_base)))) / scale,
+                    abs(a.sigma_min - b.sigma_min) / b.sigma_min)
+    assert worst <= 1e-12
+    W = fast._work[kernel.W_ROT:kernel.W_ROT + 6, :6]
+    assert fast._work[kernel.W_FLAGS, 2] == 1.0 and not np.allclose(W, np.eye(6), atol=1e-3)  # it did move
+    np.testing.assert_allclose(W.T @ W, np.eye(6), rtol=0, atol=1e-14)
+    fast.reset()
+    assert fast._work[kernel.W_FLAGS, 2] == 0.0

@@ -18,7 +18,6 @@ Sign: the wrench the environment applies to the tool (``common.messages``, conve
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import NamedTuple
 
 import msgspec
 import numpy as np
@@ -53,8 +52,9 @@ class FtStepResult:
     events: list[Event] = field(default_factory=list)
 
 
-class _Estimate(NamedTuple):
-    """One step's numbers, as the message carries them (lists of floats)."""
+class _Estimate(msgspec.Struct):
+    """One step's numbers, as the message carries them (lists of floats). A Struct: built in a fifth of a
+    NamedTuple's time, once per step."""
 
     wrench_raw: list
     wrench_base: list
@@ -154,6 +154,7 @@ class FtEstimator:
     def reset(self) -> None:
         """Start afresh (a restarted gateway): observer, filter, bias and timing."""
         self._work[:] = 0.0  # the observer, the filter and the bias
+        self._bias_list = [0.0] * 6
         self.bias_seq = 0
         self._zero: _ZeroWindow | None = None
         self._last_seq: int | None = None
@@ -195,6 +196,7 @@ class FtEstimator:
         # The filter holds (raw - old bias): shift it so the output takes the new bias at once, without a ramp.
         self.filter.value += self.bias_tool_base - bias
         self.bias_tool_base[:] = bias
+        self._bias_list = self.bias_tool_base.tolist()  # what each estimate carries, made once per change
         self.bias_seq = state.seq
         f, t = bias[:3], bias[3:]
         events.append(Event(level="info", code="ft_zeroed", seq=state.seq, stamp_ns=state.stamp_ns, source=SOURCE,
@@ -352,7 +354,7 @@ class FtEstimator:
             wrench_tool_base=est.wrench_base,
             wrench_tool_tool=est.wrench_tool,
             wrench_raw_tool_base=est.wrench_raw,
-            bias_tool_base=self.bias_tool_base.tolist(),
+            bias_tool_base=self._bias_list,
             bias_seq=self.bias_seq,
             zeroing=self._zero is not None,
             tau_external_nm=est.tau_external,

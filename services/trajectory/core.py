@@ -285,10 +285,11 @@ class TrajectoryGenerator:
         # The reference for the next step: the plan (or the resting pose) plus the overlay offset.
         nxt = state.seq + 1
         base = self._start_sample(nxt) if self._active is not None else self._ref
-        position, twist = base.position_m.copy(), base.twist.copy()
+        position, twist = base.position_m, base.twist  # only read, unless an overlay adds to new arrays
         if self._overlay is not None:
             o = self._overlay.sample((nxt - self._overlay_start) * self._dt)
-            position += o.offset_m
+            position = position + o.offset_m
+            twist = twist.copy()
             twist[:3] += o.velocity_m_s
             if o.state != self._overlay_state:
                 events.append(self._event("info", f"overlay_{o.state}", f"overlay {self._overlay_id}: {o.state}"))
