@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from functools import cached_property
 
 _NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
 REPLAY_NS = "replay"
@@ -26,7 +27,10 @@ def check_name(kind: str, value: str) -> str:
 
 @dataclass(frozen=True)
 class Keys:
-    """All keys of one robot. ``Keys("lab", "iiwa").state == "lab/iiwa/robot/state"``."""
+    """All keys of one robot. ``Keys("lab", "iiwa").state == "lab/iiwa/robot/state"``.
+
+    Each named key is spelt (and its parts checked) once per ``Keys``, then kept: the reply path asks for some on
+    every message, and spelling one costs about a microsecond."""
 
     ns: str = "lab"
     robot: str = "iiwa"
@@ -35,102 +39,102 @@ class Keys:
         check_name("namespace", self.ns)
         check_name("robot", self.robot)
 
-    @property
+    @cached_property
     def prefix(self) -> str:
         return f"{self.ns}/{self.robot}"
 
     def key(self, service: str, topic: str) -> str:
         return f"{self.prefix}/{check_name('service', service)}/{check_name('topic', topic)}"
 
-    @property
+    @cached_property
     def state(self) -> str:
         return self.key("robot", "state")
 
-    @property
+    @cached_property
     def command(self) -> str:
         return self.key("robot", "command")
 
-    @property
+    @cached_property
     def reference(self) -> str:
         return self.key("controller", "reference")
 
-    @property
+    @cached_property
     def controller_config(self) -> str:
         return self.key("controller", "config")
 
-    @property
+    @cached_property
     def controller_effective_config(self) -> str:
         """Read-only: a get answers the effective config and ignores any payload (``controller/config`` takes a get
         with a payload as an update, so access control could not let a viewer read it without letting them set it)."""
         return self.key("controller", "effective_config")
 
-    @property
+    @cached_property
     def controller_status(self) -> str:
         return self.key("controller", "status")
 
-    @property
+    @cached_property
     def wrench(self) -> str:
         return self.key("controller", "wrench")
 
-    @property
+    @cached_property
     def perturb(self) -> str:
         return self.key("sim", "perturb")
 
-    @property
+    @cached_property
     def sim_truth(self) -> str:
         return self.key("sim", "truth")
 
-    @property
+    @cached_property
     def clock_ack(self) -> str:
         return self.key("clock", "ack")
 
-    @property
+    @cached_property
     def trajectory_goal(self) -> str:
         return self.key("trajectory", "goal")
 
-    @property
+    @cached_property
     def trajectory_cancel(self) -> str:
         return self.key("trajectory", "cancel")
 
-    @property
+    @cached_property
     def trajectory_overlay(self) -> str:
         return self.key("trajectory", "overlay")
 
-    @property
+    @cached_property
     def trajectory_status(self) -> str:
         return self.key("trajectory", "status")
 
-    @property
+    @cached_property
     def ft_wrench(self) -> str:
         return self.key("ft", "wrench")
 
-    @property
+    @cached_property
     def ft_zero(self) -> str:
         return self.key("ft", "zero")
 
-    @property
+    @cached_property
     def gateway_resume(self) -> str:
         return self.key("gateway", "resume")
 
-    @property
+    @cached_property
     def fri_mock_control(self) -> str:
         return self.key("fri_mock", "control")
 
-    @property
+    @cached_property
     def fri_mock_status(self) -> str:
         return self.key("fri_mock", "status")
 
-    @property
+    @cached_property
     def events(self) -> str:
         return f"{self.prefix}/events"
 
-    @property
+    @cached_property
     def all(self) -> str:
         return f"{self.prefix}/**"
 
     def alive(self, service: str) -> str:
         return f"{self.prefix}/@alive/{check_name('service', service)}"
 
-    @property
+    @cached_property
     def alive_all(self) -> str:
         return f"{self.prefix}/@alive/*"

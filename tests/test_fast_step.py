@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from common import chain_dynamics
+from common.codec import encode
 from common.config import WORKING_POSE_RAD, ControllerParams
 from common.messages import ControllerConfig, ControllerStatus, Pose, PoseReference, RobotState, WrenchCommand
 from common.robot_model import POSITION_LIMIT_RAD, VELOCITY_LIMIT_RAD_S, load_pinocchio
@@ -208,8 +209,9 @@ def test_a_compiled_step_that_differs_is_refused(monkeypatch, name):
     with pytest.raises(StepMismatch, match="differs from the readable one"):
         ImpedanceController(MODEL)
     monkeypatch.setattr(step_kernel, name, real)
-    # Pinocchio's terms give the readable step's numbers exactly; the chain kernels' own, to rounding.
-    assert check_fast_step(MODEL, ControllerParams()) <= (1e-12 if name == "control_step_chain" else 0.0)
+    # Pinocchio's terms give the readable step's numbers but for the tool-frame wrench's rotation (summed in another
+    # order: 1e-19 here); the chain kernels' own terms, to rounding (4e-14).
+    assert check_fast_step(MODEL, ControllerParams()) <= (1e-12 if name == "control_step_chain" else 1e-16)
 
 
 def test_without_numba_the_readable_step_runs_and_the_compiled_one_cannot_be_asked_for(monkeypatch):
@@ -218,3 +220,31 @@ def test_without_numba_the_readable_step_runs_and_the_compiled_one_cannot_be_ask
     with pytest.raises(RuntimeError, match="needs numba"):
         ImpedanceController(MODEL, fast=True)
     assert core.sk is step_kernel
+
+
+@pytest.mark.parametrize("fast", [True, False], ids=["compiled", "readable"])
+def test_the_step_reads_no_pose_of_the_state(fast):
+    """A tool-frame wrench turns with the TCP rotation of the controller's own kinematics at the measured q, and
+    nothing else in the step reads the state's poses: with NaN poses the commands and statuses are the same, bit
+    for bit, through random sessions with tool-frame wrenches (the FRI reply path relies on it: its control state
+    has no poses yet)."""
+    nan_pose = Pose([float("nan")] * 3, [float("nan")] * 4)
+    rng = np.random.default_rng(21)
+    params = _params(rng)
+    a = ImpedanceController(MODEL, msgspec.structs.replace(params), fast=fast, self_check=False)
+    b = ImpedanceController(MODEL, msgspec.structs.replace(params), fast=fast, self_check=False)
+    pose = Pose(*[v.tolist() for v in a.law.tcp_pose(np.asarray(WORKING_POSE_RAD))])
+    tool_wrenches = 0
+    for k in range(1, 401):
+        messages = _inputs(rng, pose)
+        if k % 50 == 1:
+            messages.append(WrenchCommand(wrench=rng.uniform(-10.0, 10.0, 6).tolist(), frame="tool"))
+        for message in messages:
+            message.seq = k
+            a.submit(message), b.submit(msgspec.structs.replace(message))
+        tool_wrenches += a.current("wrench").frame == "tool"
+        state = _state(rng, k, pose)
+        blind = msgspec.structs.replace(state, pose_flange_base=nan_pose, pose_tool_base=nan_pose)
+        x, y = a.step(state), b.step(blind)
+        assert encode(x.command) == encode(y.command) and encode(x.status) == encode(y.status), f"step {k}"
+    assert tool_wrenches > 200

@@ -6,6 +6,7 @@ through fri-mock at 1 ms with the controller inside the gateway's reply path."""
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 
@@ -568,10 +569,11 @@ def test_under_sched_fifo_the_spin_is_capped_and_the_bridged_bus_threads_run_one
 
 def test_the_composed_reply_path_hands_the_controller_a_control_state_that_the_published_state_completes():
     """Before each reply the controller gets the control state: the message's robot state as the reply finds it,
-    without the session report (``fri`` None). After the reply the published state is that state completed with
-    what the reply decided (torque sent, hold, command counts) and ``fri``; every other field is the same. The
-    controller ignores ``fri``: a second controller fed the published states, with the reply's fields as the
-    control state had them, gives the very command bytes each reply was computed from."""
+    without the session report (``fri`` None) and the poses (NaN). After the reply the published state is that
+    state completed with what the reply decided (torque sent, hold, command counts), ``fri`` and the poses (the
+    model's, at the message's q); every other field is the same. The controller ignores ``fri`` and the poses: a
+    second controller fed the published states, with the reply's fields as the control state had them, gives the
+    very command bytes each reply was computed from."""
 
     import msgspec
 
@@ -581,7 +583,8 @@ def test_the_composed_reply_path_hands_the_controller_a_control_state_that_the_p
     from services.composed import Composition
     from services.controller.core import ImpedanceController
     from services.fri_mock.core import MockController
-    from services.gateway.fri_core import FriGatewayCore
+    from services.gateway.fri_core import FriGatewayCore, PinocchioKinematics
+    from services.gateway.fri_output import POSES_AFTER_REPLY
     from tests.test_fri_processes import free_udp_port
 
     config = msgspec.convert({"gateway": {"backend": "fri", "mode": "realtime"},
@@ -605,6 +608,8 @@ def test_the_composed_reply_path_hands_the_controller_a_control_state_that_the_p
     bus.subscribe(node.keys.command, lambda k, p: commands.append(p))
     shadow = ImpedanceController(load_pinocchio(config.tool), config.controller)
     reply_fields = ("tau_commanded_nm", "holding", "cycles_fresh", "cycles_late", "cycles_missed", "fri")
+    pose_fields = ("pose_flange_base", "pose_tool_base")
+    kinematics = PinocchioKinematics(config.tool)
     checked = applying = 0
     try:
         for i, data in enumerate(messages):
@@ -618,8 +623,11 @@ def test_the_composed_reply_path_hands_the_controller_a_control_state_that_the_p
             node._publish(published, core.drain_events())
             node._release()
             assert published.fri is not None and published.seq == control.seq
+            assert (control.pose_flange_base, control.pose_tool_base) == (POSES_AFTER_REPLY, POSES_AFTER_REPLY)
+            assert math.isnan(control.pose_tool_base.quat_wxyz[0])
+            assert (published.pose_flange_base, published.pose_tool_base) == kinematics.poses(published.q_rad)
             for field in RobotState.__struct_fields__:
-                if field not in reply_fields:
+                if field not in reply_fields + pose_fields:
                     assert getattr(published, field) == getattr(control, field), field
             assert published.tau_commanded_nm == core._tau_sent and published.holding == core.holding
             as_given = msgspec.structs.replace(published, **{f: getattr(control, f) for f in reply_fields[:-1]})

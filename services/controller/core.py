@@ -28,7 +28,6 @@ from common.bounds import (
 )
 from common.codec import InvalidMessage, check_finite
 from common.config import WORKING_POSE_RAD, ControllerParams
-from common.geometry import matrix_from_quat, quat_normalize
 from common.messages import (
     ControllerConfig,
     ControllerStatus,
@@ -256,7 +255,7 @@ class ImpedanceController:
     def _set_wrench(self, cmd: WrenchCommand) -> None:
         self._wrench = cmd
         self._wrench_target = _vec(cmd.wrench)
-        self._targets[sk.T_WRENCH[0]:sk.T_WRENCH[1]] = cmd.wrench  # in the base frame; a tool one is set each step
+        self._targets[sk.T_WRENCH[0]:sk.T_WRENCH[1]] = cmd.wrench  # in its own frame: a tool one is turned each step
 
     def restart(self) -> None:
         """The robot's clock started again (a restarted gateway): the next state is a new bumpless start.
@@ -360,16 +359,11 @@ class ImpedanceController:
         self._last_stamp_ns = state.stamp_ns
         if not self._started:
             self._start(state, q, events)
-        wrench_target = self._wrench_target
-        if self._wrench.frame == "tool":
-            # Fixed in the tool: re-expressed in the base every step (same point, the TCP, so only R).
-            R = matrix_from_quat(quat_normalize(state.pose_tool_base.quat_wxyz))
-            wrench_target = np.concatenate((R @ wrench_target[:3], R @ wrench_target[3:]))
         # One sample's rate budget: after an outage the measured dt is long, but the new torque applies at once.
         rate_dt = min(dt, state.sample_time_s) if state.sample_time_s > 0.0 else dt
         if self.fast:
-            return self._step_compiled(state, q, dq, dt, rate_dt, wrench_target, events)
-        return self._step_reference(state, q, dq, dt, rate_dt, wrench_target, events)
+            return self._step_compiled(state, q, dq, dt, rate_dt, events)
+        return self._step_reference(state, q, dq, dt, rate_dt, events)
 
     def _start(self, state: RobotState, q: np.ndarray, events: list[Event]) -> None:
         """The first state of a session: reference, its filter and the nullspace target at the measured pose."""
@@ -385,7 +379,7 @@ class ImpedanceController:
                             seq=state.seq, stamp_ns=state.stamp_ns, source=SOURCE))
 
     def _step_compiled(self, state: RobotState, q: np.ndarray, dq: np.ndarray, dt: float, rate_dt: float,
-                       wrench_target: np.ndarray, events: list[Event]) -> StepResult:
+                       events: list[Event]) -> StepResult:
         """The numeric step in one compiled call (``step_kernel.control_step``); the same numbers as
         ``_step_reference``."""
         p = self.params
@@ -398,7 +392,7 @@ class ImpedanceController:
             options |= sk.O_HOLDING
             t[sk.T_APPLIED[0]:sk.T_APPLIED[1]] = state.tau_commanded_nm
         if self._wrench.frame == "tool":
-            t[sk.T_WRENCH[0]:sk.T_WRENCH[1]] = wrench_target
+            options |= sk.O_WRENCH_TOOL  # the kernel turns it by the TCP rotation of its own kinematics
         s = self._step_params
         s[sk.P_DT] = dt
         s[sk.P_GUARD_STEP] = p.torque_rate_limit_nm_s * max(rate_dt, 0.0)
@@ -425,10 +419,17 @@ class ImpedanceController:
             non_finite=bool(flags & sk.F_NON_FINITE), causes=causes)
 
     def _step_reference(self, state: RobotState, q: np.ndarray, dq: np.ndarray, dt: float, rate_dt: float,
-                        wrench_target: np.ndarray, events: list[Event]) -> StepResult:
+                        events: list[Event]) -> StepResult:
         """The numeric step in its readable formulation: each filter, the law, the barrier, the brake and the
         guard in turn."""
         p = self.params
+        wrench_target = self._wrench_target
+        if self._wrench.frame == "tool":
+            # Fixed in the tool: re-expressed in the base every step (same point, the TCP, so only R), by the TCP
+            # rotation of the model the law uses, at the measured q (not the state's pose: the Jacobian that maps the
+            # wrench to torques comes from the same kinematics).
+            R = self.law.tcp_rotation(q)
+            wrench_target = np.concatenate((R @ wrench_target[:3], R @ wrench_target[3:]))
         # Filters toward the targets, with the measured dt.
         twist = self._ref_twist
         if twist is None:

@@ -97,6 +97,11 @@ class ImpedanceLaw:
         self._eye6 = np.eye(6)
         self._lower = np.tril_indices(self.nv, -1)
 
+    def tcp_rotation(self, q: np.ndarray) -> np.ndarray:
+        """R_base_tool: the TCP's rotation in the base frame at ``q``."""
+        pin.forwardKinematics(self.model, self.data, q)
+        return pin.updateFramePlacement(self.model, self.data, self.frame_id).rotation.copy()
+
     def tcp_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """TCP position [m] and quaternion (w, x, y, z) in the base frame."""
         pin.framesForwardKinematics(self.model, self.data, q)

@@ -33,8 +33,8 @@ S_WRENCH, S_NULLSPACE, S_GUARD_LAST = (21, 27), (27, 34), (34, 41)
 STATE_SIZE = 41
 
 #: Targets and inputs of the step: the gains (14), reference position (3), quaternion (4) and twist (6), and
-#: nullspace posture (7) the filters move toward; the wrench target in the base frame (6); the torque the gateway
-#: applies while it holds the arm (7).
+#: nullspace posture (7) the filters move toward; the wrench target (6: in the base frame, or in the tool frame
+#: with O_WRENCH_TOOL); the torque the gateway applies while it holds the arm (7).
 T_GAINS, T_REF_POSITION, T_REF_QUAT, T_TWIST = (0, 14), (14, 17), (17, 21), (21, 27)
 T_NULLSPACE, T_WRENCH, T_APPLIED = (27, 34), (34, 40), (40, 47)
 TARGETS_SIZE = 47
@@ -48,9 +48,10 @@ PARAMS_SIZE = 17
 #: Rows of the limits array (4 x n): lower and upper position [rad], torque [N m], velocity [rad/s].
 L_LOWER, L_UPPER, L_TORQUE, L_VELOCITY = range(4)
 
-#: Option bits.
-O_INERTIA, O_DYNAMIC, O_CORIOLIS, O_GRAVITY, O_TWIST, O_HOLDING, O_NS_TARGET, O_BARRIER, O_BRAKE = (
-    1 << i for i in range(9))
+#: Option bits. O_WRENCH_TOOL: the wrench target is fixed in the tool, turned into the base frame each step by the
+#: TCP's rotation from this step's kinematics (the placement ``oMf``).
+O_INERTIA, O_DYNAMIC, O_CORIOLIS, O_GRAVITY, O_TWIST, O_HOLDING, O_NS_TARGET, O_BARRIER, O_BRAKE, O_WRENCH_TOOL = (
+    1 << i for i in range(10))
 
 #: Output buffer: the law kernel's layout (``kernel.OUT_*``), then the guarded torque and the barrier's torque.
 OUT_TAU = (kernel.OUT_SIZE, kernel.OUT_SIZE + 7)
@@ -111,7 +112,15 @@ def control_step(J, Minv, coriolis_nm, g, oMf, q, dq, state, targets, params, li
     _low_pass(gains, targets[T_GAINS[0]:T_GAINS[1]], _blend(params[P_GAIN_TAU], dt))
     if options & O_NS_TARGET:
         _low_pass(q_nullspace, targets[T_NULLSPACE[0]:T_NULLSPACE[1]], _blend(params[P_NS_TAU], dt))
-    _low_pass(wrench, targets[T_WRENCH[0]:T_WRENCH[1]], _blend(params[P_WRENCH_TAU], dt))
+    wrench_target = targets[T_WRENCH[0]:T_WRENCH[1]]
+    if options & O_WRENCH_TOOL:
+        # Fixed in the tool: the same point (the TCP), so only the axes turn, R_base_tool w.
+        tool = wrench_target
+        wrench_target = np.empty(6)
+        for part in (0, 3):
+            for i in range(3):
+                wrench_target[part + i] = oMf[i, 0] * tool[part] + oMf[i, 1] * tool[part + 1] + oMf[i, 2] * tool[part + 2]
+    _low_pass(wrench, wrench_target, _blend(params[P_WRENCH_TAU], dt))
 
     # The law, with this step's filtered gains.
     scalars = np.empty(kernel.N_SCALARS)

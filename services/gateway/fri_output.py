@@ -4,6 +4,7 @@ published after it (with the flange and tool poses from the same model the contr
 
 from __future__ import annotations
 
+import math
 from typing import Protocol
 
 import msgspec
@@ -19,6 +20,10 @@ from services.gateway.fri_session import (
     SAFETY_NORMAL,
     SOURCE,
 )
+
+#: The poses of the control state: computed after the reply (``state``), NaN until then so that a reader would see it.
+POSES_AFTER_REPLY = Pose([math.nan] * 3, [math.nan] * 4)
+_ORIGIN = Pose([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
 
 
 class Kinematics(Protocol):
@@ -183,24 +188,26 @@ class ReplyAndState:
             datagrams_rejected=self.rejected,
             monitoring_lost=self.lost,
         )
-        return msgspec.structs.replace(base, tau_commanded_nm=self._tau_sent, holding=self.holding,
-                                       cycles_fresh=self.fresh, cycles_late=self.late, cycles_missed=self.missed, fri=fri)
+        if self.kinematics is not None:
+            flange, tool = self.kinematics.poses(r.q)
+        else:
+            flange = tool = _ORIGIN
+        return msgspec.structs.replace(base, pose_flange_base=flange, pose_tool_base=tool, tau_commanded_nm=self._tau_sent,
+                                       holding=self.holding, cycles_fresh=self.fresh, cycles_late=self.late,
+                                       cycles_missed=self.missed, fri=fri)
 
     def control_state(self) -> RobotState | None:
         """What the controller is given in the reply path, before the reply: the robot state of the last accepted
         message as the reply finds it (the torque last sent, the hold and counts so far), without the session's
-        report (``fri`` is None: nothing in the controller reads it; ``state`` adds it after the reply). Built once
-        per message; None before the first message with q."""
+        report (``fri`` is None) and the flange and tool poses (NaN, ``POSES_AFTER_REPLY``): nothing in the
+        controller reads them (tests/test_fast_step.py), and ``state`` adds them after the reply. Built once per
+        message; None before the first message with q."""
         r = self.robot
         if r.q is None:
             return None
         if self._control_state_of is r.q and self._control_state.seq == self.seq:
             return self._control_state
         zeros = [0.0] * wire.N_JOINTS
-        if self.kinematics is not None:
-            flange, tool = self.kinematics.poses(r.q)
-        else:
-            flange = tool = Pose([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0])
         sign = float(self.cfg.external_torque_sign)
         tau_ext = [sign * t for t in r.tau_external] if r.tau_external is not None else zeros
         self._control_state_of = r.q
@@ -213,8 +220,8 @@ class ReplyAndState:
             tau_measured_nm=r.tau_measured if r.tau_measured is not None else zeros,
             tau_commanded_nm=self._tau_sent,
             tau_external_nm=tau_ext,
-            pose_flange_base=flange,
-            pose_tool_base=tool,
+            pose_flange_base=POSES_AFTER_REPLY,
+            pose_tool_base=POSES_AFTER_REPLY,
             mode="realtime",
             gravity_compensated=True,
             holding=self.holding,
