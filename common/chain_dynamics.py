@@ -254,6 +254,16 @@ def gravity(chain, kin, g):
 
 
 @jit
+def _moment_about_origin(kin, k, moment, vector):
+    """``moment`` (of ``vector``, about ``o_{k+1}``) taken about ``o_k`` in place: ``+= (o_{k+1} - o_k) x vector``."""
+    d0, d1, d2 = _from_to(kin, k, K_O, k + 1, K_O)
+    x0, x1, x2 = _cross(d0, d1, d2, vector[0], vector[1], vector[2])
+    moment[0] += x0
+    moment[1] += x1
+    moment[2] += x2
+
+
+@jit
 def _body_velocities(chain, kin, dq, w, vo, vc):
     """Angular velocity ``w`` of each body, velocity ``vo`` of its joint's origin and ``vc`` of its centre (n x 3)."""
     n = chain.shape[0] - 1
@@ -324,11 +334,7 @@ def coriolis(chain, kin, dq, out):
     nm = np.zeros(3)
     for k in range(n - 1, -1, -1):
         if k < n - 1:
-            d0, d1, d2 = _from_to(kin, k, K_O, k + 1, K_O)
-            x0, x1, x2 = _cross(d0, d1, d2, f[0], f[1], f[2])
-            nm[0] += x0
-            nm[1] += x1
-            nm[2] += x2
+            _moment_about_origin(kin, k, nm, f)
         r0, r1, r2 = _from_to(kin, k, K_O, k, K_C)
         x0, x1, x2 = _cross(r0, r1, r2, F[k, 0], F[k, 1], F[k, 2])
         nm[0] += N[k, 0] + x0
@@ -352,12 +358,7 @@ def momentum_terms(chain, kin, dq, momentum, ctdq):
     L = np.zeros(3)  # their angular momentum about o_k
     for k in range(n - 1, -1, -1):
         if k < n - 1:
-            # Moved from o_{k+1} to o_k: L += (o_{k+1} - o_k) x P.
-            d0, d1, d2 = _from_to(kin, k, K_O, k + 1, K_O)
-            x0, x1, x2 = _cross(d0, d1, d2, P[0], P[1], P[2])
-            L[0] += x0
-            L[1] += x1
-            L[2] += x2
+            _moment_about_origin(kin, k, L, P)
         m = chain[k, C_MASS]
         p0, p1, p2 = m * vc[k, 0], m * vc[k, 1], m * vc[k, 2]
         inertia = kin[k, K_I:K_I + 9]
