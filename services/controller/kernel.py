@@ -149,7 +149,9 @@ def _tridiagonal_eigen(d, e, Z):
                 break  # d[low] is an eigenvalue
             # The shift: the eigenvalue of the leading 2x2 nearer d[low].
             g = (d[low + 1] - d[low]) / (2.0 * e[low])
-            r = math.hypot(g, 1.0)
+            # sqrt(x^2 + y^2), not hypot: a third of the step's time less. It cannot overflow here: e[low] is not
+            # negligible, so |g| < 1 / (2 eps), and the rotations below work on the entries of a 6 x 6 inertia.
+            r = math.sqrt(g * g + 1.0)
             g = d[m] - d[low] + e[low] / (g + (r if g >= 0.0 else -r))
             s = 1.0
             c = 1.0
@@ -159,7 +161,7 @@ def _tridiagonal_eigen(d, e, Z):
                 # A Givens rotation in the plane (i, i + 1) chases the bulge up the diagonal.
                 f = s * e[i]
                 b = c * e[i]
-                r = math.hypot(f, g)
+                r = math.sqrt(f * f + g * g)
                 e[i + 1] = r
                 if r == 0.0:
                     d[i + 1] -= p  # an off-diagonal vanished: the block splits here
