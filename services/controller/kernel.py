@@ -149,7 +149,7 @@ def _tridiagonal_eigen(d, e, Z):
                 break  # d[low] is an eigenvalue
             # The shift: the eigenvalue of the leading 2x2 nearer d[low].
             g = (d[low + 1] - d[low]) / (2.0 * e[low])
-            # sqrt(x^2 + y^2), not hypot: a third of the step's time less. It cannot overflow here: e[low] is not
+            # sqrt(x^2 + y^2), not hypot: the QL steps take a third less time. It cannot overflow here: e[low] is not
             # negligible, so |g| < 1 / (2 eps), and the rotations below work on the entries of a 6 x 6 inertia.
             r = math.sqrt(g * g + 1.0)
             g = d[m] - d[low] + e[low] / (g + (r if g >= 0.0 else -r))
