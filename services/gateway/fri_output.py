@@ -154,8 +154,8 @@ class ReplyAndState:
 
     def state(self) -> RobotState | None:
         """The robot state of the last accepted message (after its reply), or None before the first one with q: the
-        control state completed with what the reply decided (the torque sent, the hold, the command counts) and the
-        session's report (``fri``)."""
+        control state completed with what the reply decided (the torque sent, the hold, the command counts), the
+        session's report (``fri``) and the flange and tool poses."""
         self._bookkeep()
         base = self.control_state()
         if base is None:
