@@ -209,28 +209,17 @@ def record_trajectory(n: int) -> dict:
             "schedule": schedule, "sim_step_ns": sim_ns, "torques": torques, "final_q": sim.state().q_rad}
 
 
-def _chain_terms_call(pin_model, frame_id: int):
-    """The compiled step's model terms (default options: TCP placement and Jacobian, M^-1, C dq) as one compiled
-    call into preallocated buffers, as ``step_kernel.control_step_chain`` computes them before the law."""
+def _chain_terms_call(pin_model, frame_id: int, options: int):
+    """The compiled step's model terms for ``options`` (``step_kernel.chain_terms``, what ``control_step_chain``
+    computes before the law) as one call into preallocated buffers."""
     from common import chain_dynamics
-    from common.jit import jit
-    from services.controller import kernel
-
-    @jit
-    def terms(chain, kin, q, dq, H, J, M, Minv, coriolis):
-        chain_dynamics.kinematics(chain, q, kin)
-        chain_dynamics.tcp_placement(kin, H)
-        chain_dynamics.tcp_jacobian(chain, kin, J)
-        chain_dynamics.mass_matrix(chain, kin, M)
-        kernel.cholesky_inverse(M, Minv)
-        chain_dynamics.coriolis(chain, kin, dq, coriolis)
+    from services.controller import step_kernel
 
     chain = chain_dynamics.chain_array(pin_model, frame_id)
     n = pin_model.nv
-    buffers = (chain_dynamics.kin_array(chain), np.empty((4, 4)), np.empty((6, n)), np.empty((n, n)), np.empty((n, n)),
-               np.empty(n))
-    kin, H, J, M, Minv, coriolis = buffers
-    return lambda q, dq: terms(chain, kin, q, dq, H, J, M, Minv, coriolis)
+    kin, H, J, Minv = chain_dynamics.kin_array(chain), np.empty((4, 4)), np.empty((6, n)), np.empty((n, n))
+    coriolis, g = np.empty(n), np.empty(n)
+    return lambda q, dq: step_kernel.chain_terms(chain, kin, q, dq, options, H, J, Minv, coriolis, g)
 
 
 def bench_tick(ticks: int, warm: int) -> dict:
@@ -303,7 +292,7 @@ def bench_tick(ticks: int, warm: int) -> dict:
     # The model terms on the recorded states: Pinocchio's (what the readable step's law asks for), and the compiled
     # step's own (common.chain_dynamics), each as one call from Python would cost them.
     terms_law = FastImpedanceLaw(traj["pin_model"], self_check=False)
-    chain_terms = _chain_terms_call(traj["pin_model"], terms_law.frame_id)
+    chain_terms = _chain_terms_call(traj["pin_model"], terms_law.frame_id, ctrl._options)  # the session's options
     terms_ns, chain_ns = [], []
     with quiet_gc():
         for state in states:

@@ -238,9 +238,7 @@ class ImpedanceController:
                          (sk.O_BARRIER, p.joint_limit_avoidance), (sk.O_BRAKE, p.joint_speed_braking)):
             options |= flag if on else 0
         self._options = options
-        # M^-1 is needed by the law's inertia design or dynamic projector, and by the barrier's and brake's joint
-        # inertia (Pinocchio's terms are computed before the compiled step knows whether those act).
-        self._need_minv = bool(options & (sk.O_INERTIA | sk.O_DYNAMIC | sk.O_BARRIER | sk.O_BRAKE))
+        self._need_minv = bool(options & sk.O_NEEDS_MINV)
 
     def _set_reference(self, ref: PoseReference) -> None:
         self._reference = ref

@@ -52,6 +52,9 @@ L_LOWER, L_UPPER, L_TORQUE, L_VELOCITY = range(4)
 #: TCP's rotation from this step's kinematics (the placement ``oMf``).
 O_INERTIA, O_DYNAMIC, O_CORIOLIS, O_GRAVITY, O_TWIST, O_HOLDING, O_NS_TARGET, O_BARRIER, O_BRAKE, O_WRENCH_TOOL = (
     1 << i for i in range(10))
+#: The options that read M^-1: the law's inertia design and dynamic projector, and the barrier's and brake's joint
+#: inertia (the model terms are computed before the step knows whether those act).
+O_NEEDS_MINV = O_INERTIA | O_DYNAMIC | O_BARRIER | O_BRAKE
 
 #: Output buffer: the law kernel's layout (``kernel.OUT_*``), then the guarded torque and the barrier's torque.
 OUT_TAU = (kernel.OUT_SIZE, kernel.OUT_SIZE + 7)
@@ -193,26 +196,35 @@ def control_step(J, Minv, coriolis_nm, g, oMf, q, dq, state, targets, params, li
 
 
 @_jit
-def control_step_chain(chain, kin, q, dq, state, targets, params, limits, options, out):
-    """``control_step`` with its model terms computed here from ``chain`` (``common.chain_dynamics.chain_array``;
-    ``kin`` its work array): each only when the options read it, zeros otherwise, as the readable step's."""
+def chain_terms(chain, kin, q, dq, options, oMf, J, Minv, coriolis_nm, g):
+    """The model terms ``control_step`` reads, from ``chain`` (``common.chain_dynamics.chain_array``; ``kin`` its
+    work array), into the given buffers: the TCP placement and Jacobian always, ``M^-1`` (by a Cholesky inverse of
+    ``M``), ``C dq`` and ``g`` only when the options read them, zeros otherwise, as the readable step's."""
     n = q.shape[0]
     chain_dynamics.kinematics(chain, q, kin)
-    oMf = np.empty((4, 4))
     chain_dynamics.tcp_placement(kin, oMf)
-    J = np.empty((6, n))
     chain_dynamics.tcp_jacobian(chain, kin, J)
-    Minv = np.zeros((n, n))
-    if options & (O_INERTIA | O_DYNAMIC | O_BARRIER | O_BRAKE):
+    if options & O_NEEDS_MINV:
         M = np.empty((n, n))
         chain_dynamics.mass_matrix(chain, kin, M)
         kernel.cholesky_inverse(M, Minv)
-    coriolis_nm = np.zeros(n)
+    else:
+        Minv[:, :] = 0.0
+    coriolis_nm[:] = 0.0
     if options & O_CORIOLIS:
         chain_dynamics.coriolis(chain, kin, dq, coriolis_nm)
-    g = np.zeros(n)
+    g[:] = 0.0
     if options & O_GRAVITY:
         chain_dynamics.gravity(chain, kin, g)
+
+
+@_jit
+def control_step_chain(chain, kin, q, dq, state, targets, params, limits, options, out):
+    """``control_step`` with its model terms computed first (``chain_terms``), in the same call."""
+    n = q.shape[0]
+    oMf, J, Minv = np.empty((4, 4)), np.empty((6, n)), np.empty((n, n))
+    coriolis_nm, g = np.empty(n), np.empty(n)
+    chain_terms(chain, kin, q, dq, options, oMf, J, Minv, coriolis_nm, g)
     return control_step(J, Minv, coriolis_nm, g, oMf, q, dq, state, targets, params, limits, options, out)
 
 
